@@ -17,8 +17,26 @@ import numpy as np
 
 from momentba_plugin.errors import GeometryError
 
-#: below this angle (radians) the closed forms are replaced by their Taylor series
-_SMALL_ANGLE = 1e-4
+#: Below this angle (radians) the coefficient functions use their Taylor series in theta².
+#: The series below are truncated after theta^8, so at 0.1 the truncation error is < 1e-17 while the
+#: closed forms, which cancel catastrophically near 0, are accurate to ~3e-13 relative above it.
+SMALL_ANGLE_FLOAT64 = 0.1
+
+#: Taylor coefficients, in powers of theta² (theta^0, theta^2, ..., theta^8), of
+#: A = sin(t)/t, B = (1 - cos t)/t², C = (t - sin t)/t³ and D = 1/t² - cot(t/2)/(2t)
+#: (the coefficient of W² in the inverse left Jacobian). Shared with `lie_torch`.
+SERIES_A = (1.0, -1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0, 1.0 / 362880.0)
+SERIES_B = (0.5, -1.0 / 24.0, 1.0 / 720.0, -1.0 / 40320.0, 1.0 / 3628800.0)
+SERIES_C = (1.0 / 6.0, -1.0 / 120.0, 1.0 / 5040.0, -1.0 / 362880.0, 1.0 / 39916800.0)
+SERIES_D = (1.0 / 12.0, 1.0 / 720.0, 1.0 / 30240.0, 1.0 / 1209600.0, 1.0 / 47900160.0)
+
+
+def series(coefficients, t2):
+    """Evaluate sum_k c_k t2^k by Horner's rule (works on numpy arrays and torch tensors)."""
+    out = coefficients[-1]
+    for c in coefficients[-2::-1]:
+        out = out * t2 + c
+    return out
 
 
 def _as_vectors(x, n: int, name: str) -> np.ndarray:
@@ -56,12 +74,12 @@ def vee(W) -> np.ndarray:
 
 def _rodrigues_coefficients(theta: np.ndarray):
     """A = sin(t)/t, B = (1-cos t)/t², C = (t - sin t)/t³, with Taylor series for small t."""
-    small = theta < _SMALL_ANGLE
+    small = theta < SMALL_ANGLE_FLOAT64
     t = np.where(small, 1.0, theta)  # safe denominator; the small branch ignores it
     t2 = theta * theta
-    A = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(t) / t)
-    B = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(t)) / (t * t))
-    C = np.where(small, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0, (t - np.sin(t)) / (t * t * t))
+    A = np.where(small, series(SERIES_A, t2), np.sin(t) / t)
+    B = np.where(small, series(SERIES_B, t2), 0.5 * (np.sin(0.5 * t) / (0.5 * t)) ** 2)
+    C = np.where(small, series(SERIES_C, t2), (t - np.sin(t)) / (t * t * t))
     return A, B, C
 
 
@@ -104,11 +122,9 @@ def so3_left_jacobian_inv(w) -> np.ndarray:
     """Inverse left Jacobian ``I - W/2 + (1/t² - cot(t/2)/(2t)) W²``; valid for |w| < 2 pi."""
     w = _as_vectors(w, 3, "so3_left_jacobian_inv(w)")
     theta = np.linalg.norm(w, axis=-1)
-    small = theta < _SMALL_ANGLE
+    small = theta < SMALL_ANGLE_FLOAT64
     t = np.where(small, 1.0, theta)
-    t2 = theta * theta
-    D = np.where(small, 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0,
-                 1.0 / (t * t) - 1.0 / (2.0 * t * np.tan(0.5 * t)))
+    D = np.where(small, series(SERIES_D, theta * theta), 1.0 / (t * t) - 1.0 / (2.0 * t * np.tan(0.5 * t)))
     W = hat(w)
     return np.eye(3) - 0.5 * W + D[..., None, None] * (W @ W)
 
