@@ -101,11 +101,13 @@ def so3_log(R) -> np.ndarray:
     R = _as_matrices(R, 3, "so3_log(R)")
     q = rotation_to_quaternion(R)
     v, qw = q[..., :3], q[..., 3]  # qw >= 0, so the angle 2*atan2(|v|, qw) lies in [0, pi]
-    s = np.linalg.norm(v, axis=-1)
-    theta = 2.0 * np.arctan2(s, qw)
-    small = s < 1e-8 * np.maximum(qw, 1e-300)
-    # theta / s, with the series 2/qw * (1 - (s/qw)²/3) when s << qw
-    ratio = np.where(small, 2.0 / np.where(small, qw, 1.0), theta / np.where(small, 1.0, s))
+    s2 = np.sum(v * v, axis=-1)
+    # theta/s = 2 atan(s/qw)/s = (2/qw)(1 - (s/qw)²/3 + (s/qw)^4/5 - ...); series while s/qw < 1e-3
+    small = s2 < 1e-6 * qw * qw
+    qw_safe = np.where(small, qw, 1.0)
+    s_safe = np.sqrt(np.where(small, 1.0, s2))
+    x2 = s2 / (qw_safe * qw_safe)
+    ratio = np.where(small, (2.0 / qw_safe) * (1.0 - x2 / 3.0 + x2 * x2 / 5.0), 2.0 * np.arctan2(s_safe, qw) / s_safe)
     return ratio[..., None] * v
 
 
