@@ -1,0 +1,72 @@
+"""Reading whitespace- or comma-separated numeric text files with line-numbered errors.
+
+Every dataset text file (trajectories, timestamps, calibration rows, image lists) goes through
+`read_table`, so a malformed line is always reported as `file:line: what was expected`.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional, Tuple
+
+import numpy as np
+
+from momentba_plugin.errors import DatasetError
+
+
+def read_lines(path, what: str = "file") -> List[Tuple[int, List[str]]]:
+    """(line number, fields) for every non-blank line of `path` that does not start with '#'.
+
+    Fields are split on commas when the line has one, else on whitespace. A UTF-8 byte-order
+    mark is ignored. Raises DatasetError naming `what` and the path when the file is missing.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{what} not found: {path}")
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"cannot read {what} {path}: {exc}") from exc
+    rows = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        fields = [f.strip() for f in line.split(",")] if "," in line else line.split()
+        rows.append((number, fields))
+    return rows
+
+
+def read_table(path, columns: Optional[int] = None, min_columns: int = 1, what: str = "file",
+               layout: str = "") -> Tuple[np.ndarray, np.ndarray]:
+    """Parse a numeric table: returns (values (N, C) float64, line numbers (N,) int).
+
+    `columns` fixes the number of fields per row (else at least `min_columns`, and every row as
+    many as the first). `layout` describes the expected row for error messages. An empty file,
+    a row with the wrong number of fields or a field that is not a number raises DatasetError
+    with the file and line number.
+    """
+    rows = read_lines(path, what)
+    if not rows:
+        raise DatasetError(f"{what} {path} has no data rows" + (f" (expected '{layout}')" if layout else ""))
+    expected = columns if columns is not None else len(rows[0][1])
+    if expected < min_columns:
+        number, fields = rows[0]
+        raise DatasetError(f"{path}:{number}: {what} row has {len(fields)} fields, expected at least "
+                           f"{min_columns}" + (f" ('{layout}')" if layout else ""))
+    values = np.empty((len(rows), expected))
+    for k, (number, fields) in enumerate(rows):
+        if len(fields) != expected:
+            raise DatasetError(f"{path}:{number}: {what} row has {len(fields)} fields, expected {expected}"
+                               + (f" ('{layout}')" if layout else ""))
+        try:
+            values[k] = [float(f) for f in fields]
+        except ValueError:
+            raise DatasetError(f"{path}:{number}: {what} row has a field that is not a number: "
+                               f"{' '.join(fields)!r}") from None
+    return values, np.array([number for number, _ in rows], dtype=int)
+
+
+def first_bad_row(ok: np.ndarray) -> Optional[int]:
+    """Index of the first False in a boolean row mask, or None when all rows are fine."""
+    bad = np.flatnonzero(~np.asarray(ok, dtype=bool))
+    return int(bad[0]) if bad.size else None
