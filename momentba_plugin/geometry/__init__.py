@@ -5,6 +5,7 @@ This package namespace re-exports the numpy Lie functions and `PinholeCamera`; t
 carry the same names and live in `momentba_plugin.geometry.lie_torch` (imported explicitly, so that
 importing the geometry package never pulls in torch).
 """
+from momentba_plugin.geometry.camera import PinholeCamera  # noqa: F401  (re-exported)
 from momentba_plugin.geometry.lie import (  # noqa: F401  (re-exported)
     check_pose,
     hat,
