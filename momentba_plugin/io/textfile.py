@@ -70,3 +70,22 @@ def first_bad_row(ok: np.ndarray) -> Optional[int]:
     """Index of the first False in a boolean row mask, or None when all rows are fine."""
     bad = np.flatnonzero(~np.asarray(ok, dtype=bool))
     return int(bad[0]) if bad.size else None
+
+
+def timestamps_or_rate(times_path, n: int, rate_hz: float):
+    """Frame timestamps (n,) s from `times_path` (one number per line) when it exists, else
+    frame index / rate_hz. Returns (timestamps, where they came from). The file must hold n
+    non-decreasing values."""
+    times_path = Path(times_path)
+    if not times_path.is_file():
+        return np.arange(n) / rate_hz, f"frame index / {rate_hz:g} Hz (no {times_path.name})"
+    values, lines = read_table(times_path, columns=1, what="timestamps file", layout="seconds")
+    if len(values) != n:
+        raise DatasetError(f"{times_path} has {len(values)} timestamps for {n} images")
+    k = first_bad_row(np.isfinite(values[:, 0]))
+    if k is None:
+        k = first_bad_row(np.diff(values[:, 0]) >= 0)
+        k = None if k is None else k + 1
+    if k is not None:
+        raise DatasetError(f"{times_path}:{lines[k]}: timestamps must be finite and not decrease")
+    return values[:, 0], str(times_path)

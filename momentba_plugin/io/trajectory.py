@@ -90,6 +90,13 @@ def read_tum(path) -> Tuple[np.ndarray, np.ndarray]:
     return values[:, 0].copy(), _poses_from_tq(path, values[:, 1:4], values[:, 4:8], lines)
 
 
+def read_poses_tq(path) -> np.ndarray:
+    """File of `tx ty tz qx qy qz qw` rows without timestamps (TartanAir) -> poses (N, 4, 4)."""
+    values, lines = read_table(path, columns=7, what="pose file", layout="tx ty tz qx qy qz qw")
+    _check_finite(path, values, lines)
+    return _poses_from_tq(path, values[:, 0:3], values[:, 3:7], lines)
+
+
 def read_kitti(path) -> np.ndarray:
     """KITTI poses file -> T_wc (N, 4, 4)."""
     values, lines = read_table(path, columns=12, what="KITTI poses", layout=_KITTI_LAYOUT)
@@ -225,9 +232,14 @@ class TrajectoryWriter:
 # --------------------------------------------------------------------------------------------------
 # Association
 # --------------------------------------------------------------------------------------------------
-def _nearest_within(stamps_1: np.ndarray, stamps_2: np.ndarray, max_diff: float) -> Tuple[np.ndarray, np.ndarray]:
-    """For each of stamps_1, the nearest of the sorted stamps_2 within max_diff (evo's
-    `matching_time_indices`, vectorised; on equal distance the earlier stamp wins)."""
+def match_nearest(stamps_1: np.ndarray, stamps_2: np.ndarray, max_diff: float) -> Tuple[np.ndarray, np.ndarray]:
+    """For each of stamps_1, the nearest of the sorted stamps_2 within max_diff (s).
+
+    Returns (idx_1, idx_2) of the stamps_1 entries that found a partner. The same rule as evo's
+    `matching_time_indices`, vectorised (on equal distance the earlier stamp of stamps_2 wins).
+    """
+    stamps_1 = np.asarray(stamps_1, dtype=np.float64)
+    stamps_2 = np.asarray(stamps_2, dtype=np.float64)
     n2 = len(stamps_2)
     in_range = (stamps_1 >= stamps_2[0] - max_diff) & (stamps_1 <= stamps_2[-1] + max_diff)
     upper = np.minimum(np.searchsorted(stamps_2, stamps_1, side="right"), n2 - 1)
@@ -255,11 +267,28 @@ def associate(t_ref, t_est, max_diff: float = 0.01, offset: float = 0.0) -> Tupl
             raise DatasetError(f"associate: {name} timestamps must be a non-empty, finite, increasing list")
     est_longer = len(t_est) > len(t_ref)
     if est_longer:
-        idx_ref, idx_est = _nearest_within(t_ref, t_est + offset, max_diff)
+        idx_ref, idx_est = match_nearest(t_ref, t_est + offset, max_diff)
     else:
-        idx_est, idx_ref = _nearest_within(t_est, t_ref - offset, max_diff)
+        idx_est, idx_ref = match_nearest(t_est, t_ref - offset, max_diff)
     if idx_ref.size == 0:
         raise DatasetError(
             f"no timestamps associate within max_diff={max_diff} s (offset {offset} s): reference spans "
             f"[{t_ref[0]:.6f}, {t_ref[-1]:.6f}] s, estimate [{t_est[0]:.6f}, {t_est[-1]:.6f}] s")
     return idx_ref, idx_est
+
+
+def groundtruth_at(t_frames, t_gt, T_gt, max_diff: float, source) -> np.ndarray:
+    """Ground truth for each frame: the pose of the nearest ground-truth stamp within max_diff (s).
+
+    Returns (N, 4, 4) with NaN for frames that have none. Raises DatasetError naming `source`
+    (the ground-truth file) when no frame has a ground-truth stamp within max_diff.
+    """
+    t_frames = np.asarray(t_frames, dtype=np.float64)
+    out = np.full((len(t_frames), 4, 4), np.nan)
+    idx_frame, idx_gt = match_nearest(t_frames, t_gt, max_diff)
+    if idx_frame.size == 0:
+        raise DatasetError(
+            f"ground truth {source} does not associate with any frame within {max_diff} s: frames span "
+            f"[{t_frames[0]:.6f}, {t_frames[-1]:.6f}] s, ground truth [{t_gt[0]:.6f}, {t_gt[-1]:.6f}] s")
+    out[idx_frame] = T_gt[idx_gt]
+    return out
