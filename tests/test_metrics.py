@@ -242,6 +242,17 @@ def test_kitti_constant_scale_error_gives_one_percent():
     assert result["t_err_percent"] == pytest.approx(overall, rel=1e-9)
 
 
+def test_kitti_segment_ends_strictly_beyond_the_length():
+    # 1 m per frame: distances are exact integers, so a segment of L metres ends at frame f + L + 1
+    # (the devkit's `dist[i] > dist[first] + len`), not at f + L where the distance equals L
+    n = 60
+    result = kitti_segment_metric(straight_line(n, 1.0), straight_line(n, 1.01), lengths=(10.0, 20.0), step=10)
+    for L in (10, 20):
+        entry = result["per_length"][float(L)]
+        assert entry["segments"] == len([f for f in range(0, n, 10) if f + L + 1 <= n - 1])
+        assert entry["t_err_percent"] == pytest.approx(100 * 0.01 * (L + 1) / L, rel=1e-12)
+
+
 def test_kitti_constant_yaw_rate_error():
     n, h, omega, lengths = 1300, 0.37, 1e-4, (100.0, 200.0, 300.0, 400.0)
     gt = straight_line(n, h)
