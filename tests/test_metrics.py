@@ -177,17 +177,20 @@ def _read_evo(path):
     return file_interface.read_tum_trajectory_file(str(path))
 
 
-REAL_PAIRS = [
-    ("KITTI_00_gt.txt", "KITTI_00_ORB.txt"),
-    ("KITTI_00_gt.txt", "KITTI_00_SPTAM.txt"),
-    ("fr2_desk_groundtruth.txt", "fr2_desk_ORB.txt"),
-    ("freiburg1_xyz-groundtruth.txt", "freiburg1_xyz-rgbdslam.txt"),
-    ("V102_groundtruth.csv", "V102.txt"),
+# every pair with Sim(3) (the paper's setting); SE(3) on the two smaller ones (evo's own loops
+# over 4541 KITTI poses dominate the run time of this file)
+REAL_CASES = [
+    ("KITTI_00_gt.txt", "KITTI_00_ORB.txt", "sim3"),
+    ("KITTI_00_gt.txt", "KITTI_00_SPTAM.txt", "sim3"),
+    ("fr2_desk_groundtruth.txt", "fr2_desk_ORB.txt", "sim3"),
+    ("freiburg1_xyz-groundtruth.txt", "freiburg1_xyz-rgbdslam.txt", "sim3"),
+    ("freiburg1_xyz-groundtruth.txt", "freiburg1_xyz-rgbdslam.txt", "se3"),
+    ("V102_groundtruth.csv", "V102.txt", "sim3"),
+    ("V102_groundtruth.csv", "V102.txt", "se3"),
 ]
 
 
-@pytest.mark.parametrize("align", ["sim3", "se3"])
-@pytest.mark.parametrize("gt_name,est_name", REAL_PAIRS)
+@pytest.mark.parametrize("gt_name,est_name,align", REAL_CASES)
 def test_real_trajectories_match_evo(gt_name, est_name, align):
     from momentba_plugin.io.trajectory import associate, read_trajectory
 
@@ -309,15 +312,17 @@ def test_kitti_metric_matches_devkit_transcription():
     assert result["r_err_deg_per_100m"] == pytest.approx(r_ref, rel=1e-7)
 
 
-def test_kitti_metric_on_real_kitti_00_is_plausible():
+def test_kitti_metric_on_kitti_00_orb_reproduces_published_numbers():
     from momentba_plugin.io.trajectory import read_trajectory
 
     _, gt = read_trajectory(data_path("trajectories", "KITTI_00_gt.txt"))
     _, est = read_trajectory(data_path("trajectories", "KITTI_00_ORB.txt"))
     result = kitti_segment_metric(gt, est)
     assert all(result["per_length"][L]["segments"] > 0 for L in result["per_length"])
-    # a stereo-scale ORB-SLAM estimate of 00: errors of a few percent at most, not zero
-    assert 0.1 < result["t_err_percent"] < 10 and 0.01 < result["r_err_deg_per_100m"] < 10
+    # evo's KITTI_00_ORB is a stereo ORB-SLAM2 run: the ORB-SLAM2 paper (Mur-Artal & Tardos 2017,
+    # Table II) reports 0.70 % and 0.25 deg/100 m for sequence 00 with the devkit
+    assert result["t_err_percent"] == pytest.approx(0.70, abs=0.005)
+    assert result["r_err_deg_per_100m"] == pytest.approx(0.25, abs=0.005)
 
 
 # --------------------------------------------------------------------------------------------------
