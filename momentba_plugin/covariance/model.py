@@ -1,0 +1,115 @@
+"""The whole step response -> (mu, Sigma), and the one switch between covariance kinds.
+
+`make_covariance(kind, **options)` is what every caller (tracker, VO host, CLI, evaluation) uses;
+`covariance_from_response(...)` is the same thing as one call.
+
+Kinds (all return px^2 of the image the response was computed in):
+  anisotropic   the moment covariance (DESIGN.md)
+  isotropic     tr(Sigma)/2 * I of the clamped moment covariance (magnitude, no direction)
+  constant      1 px^2 * I
+  structure     Förstner structure tensor of the response map around mu, scale * M^-1 (DAC's idea
+                applied to the score map; `structure_covariance` does the same on an image)
+Whatever the kind, a FLAT / NAN / EMPTY / UNDERFLOW map gets eig_max * I: no information.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+
+from momentba_plugin.covariance import checks
+from momentba_plugin.covariance.flags import CovFlag
+from momentba_plugin.covariance.moments import masked_response, window_moments
+from momentba_plugin.covariance.peak import subpixel_peak
+from momentba_plugin.covariance.structure import structure_covariance
+from momentba_plugin.errors import ConfigError
+
+KINDS = ("anisotropic", "isotropic", "constant", "structure")
+
+
+@dataclass
+class CovarianceResult:
+    """Per-match output of the covariance step (N matches)."""
+
+    mu: torch.Tensor  #: (N, 2) sub-pixel match in response-map cells, x = column, y = row
+    Sigma: torch.Tensor  #: (N, 2, 2) covariance, full-resolution px^2
+    flags: torch.Tensor  #: (N,) int32 CovFlag bits
+    peak: torch.Tensor  #: (N,) response value at the integer argmax
+    entropy: torch.Tensor | None = None  #: (N,) H(P) in nats, when asked for
+    moment_Sigma: torch.Tensor | None = None  #: (N, 2, 2) the anisotropic moment covariance (any kind)
+
+
+@dataclass(frozen=True)
+class CovarianceModel:
+    """Settings of the covariance step; build with `make_covariance`."""
+
+    kind: str = "anisotropic"
+    tau: float = 0.02  #: softmax temperature, response units (NCC default; calibrate it)
+    sigma_w: float = 15.0  #: window std, full-resolution px
+    eig_min: float = 0.01  #: px^2
+    eig_max: float = 100.0  #: px^2
+    cell_size: float = 1.0  #: full-resolution px per response-map cell
+    structure_window: int = 2  #: box radius (cells) of the structure tensor
+    structure_scale: float = 1e-3  #: response-noise variance of the structure kind (uncalibrated default)
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ConfigError(f"covariance: unknown kind {self.kind!r}; expected one of {', '.join(KINDS)}")
+        for name in ("tau", "sigma_w", "cell_size", "structure_scale"):
+            checks.positive(name, getattr(self, name))
+        checks.eig_bounds(self.eig_min, self.eig_max)
+        if int(self.structure_window) != self.structure_window or self.structure_window < 1:
+            raise ConfigError(f"structure_window: expected an integer >= 1, got {self.structure_window!r}")
+
+    def from_response(self, response, valid=None, *, return_entropy: bool = False) -> CovarianceResult:
+        """Sub-pixel match and covariance of N response maps (N, H, W); valid: optional bool mask."""
+        response, valid = checks.response_maps(response, valid)
+        C = masked_response(response, valid)
+        mu, peak, border = subpixel_peak(C, valid)
+        mom = window_moments(
+            C, mu, peak, valid, tau=self.tau, sigma_w=self.sigma_w, eig_bounds=(self.eig_min, self.eig_max),
+            cell_size=self.cell_size, want_entropy=return_entropy,
+        )
+        flags = mom.flags | border
+        uninformative = (flags & int(CovFlag.UNINFORMATIVE)) != 0
+        eye = torch.eye(2, dtype=C.dtype, device=C.device).expand(C.shape[0], 2, 2)
+        if self.kind == "anisotropic":
+            Sigma = mom.Sigma
+        elif self.kind == "isotropic":
+            Sigma = 0.5 * (mom.Sigma[:, 0, 0] + mom.Sigma[:, 1, 1])[:, None, None] * eye
+        elif self.kind == "constant":
+            Sigma = eye.clone()
+        else:  # structure
+            clean = torch.where(torch.isfinite(C), C, torch.zeros_like(C))
+            finite = torch.isfinite(C) if valid is None else (valid & torch.isfinite(C))
+            Sigma = structure_covariance(
+                clean, mu, window=self.structure_window, scale=self.structure_scale,
+                eig_min=self.eig_min, eig_max=self.eig_max, valid=finite,
+            ) if C.shape[0] else C.new_zeros(0, 2, 2)
+            Sigma = Sigma * (self.cell_size**2) if self.cell_size != 1.0 else Sigma
+        Sigma = torch.where(uninformative[:, None, None], self.eig_max * eye, Sigma)
+        return CovarianceResult(mu=mu, Sigma=Sigma, flags=flags, peak=peak, entropy=mom.entropy, moment_Sigma=mom.Sigma)
+
+    def options(self) -> dict:
+        """The settings as a plain dict (for YAML / run.json)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def make_covariance(kind: str = "anisotropic", **options) -> CovarianceModel:
+    """The covariance step of the given kind ('anisotropic', 'isotropic', 'constant', 'structure').
+
+    options: tau, sigma_w, eig_min, eig_max, cell_size, structure_window, structure_scale (see
+    `CovarianceModel`). Unknown kind or option -> ConfigError naming the valid ones.
+    """
+    known = {f.name for f in fields(CovarianceModel)} - {"kind"}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise ConfigError(f"covariance options: unknown {', '.join(unknown)}; expected any of {', '.join(sorted(known))}")
+    return CovarianceModel(kind=kind, **options)
+
+
+def covariance_from_response(response, *, tau, sigma_w=15.0, eig_min, eig_max, valid=None, kind="anisotropic",
+                             return_entropy=False, **options) -> CovarianceResult:
+    """Response maps (N, H, W) -> CovarianceResult (sub-pixel mu, Sigma, flags, peak); see `make_covariance`."""
+    model = make_covariance(kind, tau=tau, sigma_w=sigma_w, eig_min=eig_min, eig_max=eig_max, **options)
+    return model.from_response(response, valid, return_entropy=return_entropy)
