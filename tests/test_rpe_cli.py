@@ -94,6 +94,15 @@ def write_tum(path, stamps, n):
     np.savetxt(path, rows)
 
 
+def test_cli_choices_follow_the_library():
+    from momentba_plugin.commands import rpe as command
+    from momentba_plugin.io.trajectory import TRAJECTORY_FORMATS
+    from momentba_plugin.metrics import ALIGN_MODES
+
+    assert command.ALIGN_CHOICES == ALIGN_MODES
+    assert set(command.FORMATS) == {"auto", *TRAJECTORY_FORMATS}
+
+
 def test_errors_exit_2_with_a_message(tmp_path, capsys):
     T = np.tile(np.eye(4), (10, 1, 1))
     T[:, 0, 3] = np.arange(10.0)

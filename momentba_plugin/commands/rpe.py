@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 
 FORMATS = ("auto", "tum", "kitti", "euroc")
+#: = metrics.ALIGN_MODES, spelled out so that `momentba --help` does not import numpy
 ALIGN_CHOICES = ("sim3", "se3", "none")
 
 logger = logging.getLogger(__name__)
