@@ -85,7 +85,7 @@ def test_missing_image_listed_in_euroc_csv(tmp_path):
         (cam0 / "data" / row.split(",")[1]).symlink_to(src / "data" / row.split(",")[1])
     missing = rows[4].split(",")[1]
     (cam0 / "data.csv").write_text("\n".join(rows[:5]) + "\n")
-    with pytest.raises(DatasetError, match=rf"image listed in .*data.csv not found: .*{missing}"):
+    with pytest.raises(DatasetError, match=rf"file listed in .*data.csv not found: .*{missing}"):
         load_sequence(tmp_path / "seq")
 
 

@@ -22,7 +22,7 @@ from momentba_plugin.geometry.lie import check_pose
 from momentba_plugin.io.base import Sequence
 from momentba_plugin.io.calibration import make_camera
 from momentba_plugin.io.images import FrameReader, check_image_size
-from momentba_plugin.io.textfile import read_lines
+from momentba_plugin.io.textfile import read_file_list
 from momentba_plugin.io.trajectory import groundtruth_at, read_euroc_csv, read_tum
 
 GT_FOLDER = "state_groundtruth_estimate0"
@@ -89,29 +89,6 @@ def read_sensor_yaml(path) -> tuple:
     return camera, T_BS
 
 
-def _read_image_list(csv_path: Path, data_dir: Path):
-    """(timestamps (N,) s, image paths) from a EuRoC camera `data.csv`; every listed file must exist."""
-    rows = read_lines(csv_path, "EuRoC image list")
-    if not rows:
-        raise DatasetError(f"EuRoC image list {csv_path} has no rows")
-    stamps, paths = [], []
-    for number, fields in rows:
-        if len(fields) != 2:
-            raise DatasetError(f"{csv_path}:{number}: expected 'timestamp_ns,filename', got {','.join(fields)!r}")
-        if not fields[0].isdigit():
-            raise DatasetError(f"{csv_path}:{number}: timestamp {fields[0]!r} is not an integer number of ns")
-        stamps.append(int(fields[0]) / 1e9)  # float(ns) / 1e9, as evo converts
-        paths.append(data_dir / fields[1])
-    t = np.array(stamps)
-    bad = np.flatnonzero(np.diff(t) <= 0)
-    if bad.size:
-        raise DatasetError(f"{csv_path}:{rows[bad[0] + 1][0]}: image timestamps must increase")
-    missing = [p for p in paths if not p.is_file()]
-    if missing:
-        raise DatasetError(f"image listed in {csv_path} not found: {missing[0]} ({len(missing)} missing in all)")
-    return t, paths
-
-
 def _read_groundtruth(gt_dir: Path):
     """(timestamps, T_WB, path) from the first ground-truth file present, or None."""
     for name in GT_FILES:
@@ -131,7 +108,8 @@ def load_euroc(path, camera: str = "cam0", gt_max_diff: float = 0.005, grey=None
     if not cam_dir.is_dir():
         raise DatasetError(f"EuRoC camera folder not found: {cam_dir}")
     cam, T_BS = read_sensor_yaml(cam_dir / "sensor.yaml")
-    t, image_paths = _read_image_list(cam_dir / "data.csv", cam_dir / "data")
+    t, image_paths = read_file_list(cam_dir / "data.csv", "EuRoC image list", cam_dir / "data", stamp_divisor=1e9,
+                                    layout="timestamp_ns,filename")
     check_image_size(image_paths[0], cam.width, cam.height)
     extra = {"T_BS": T_BS, "camera_source": str(cam_dir / "sensor.yaml"), "gt_source": None}
     gt = _read_groundtruth(mav0 / GT_FOLDER)

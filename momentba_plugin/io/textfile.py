@@ -13,6 +13,24 @@ import numpy as np
 from momentba_plugin.errors import DatasetError
 
 
+def _split(line: str) -> List[str]:
+    """Fields of a data line: comma-separated when it has a comma, else whitespace-separated."""
+    return [f.strip() for f in line.split(",")] if "," in line else line.split()
+
+
+def first_data_line(path, what: str = "file") -> Tuple[int, str]:
+    """(line number, stripped text) of the first non-blank, non-comment line, or (0, '') if none."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{what} not found: {path}")
+    with open(path, encoding="utf-8-sig") as f:
+        for number, line in enumerate(f, start=1):
+            line = line.strip()
+            if line and not line.startswith("#"):
+                return number, line
+    return 0, ""
+
+
 def read_lines(path, what: str = "file") -> List[Tuple[int, List[str]]]:
     """(line number, fields) for every non-blank line of `path` that does not start with '#'.
 
@@ -31,8 +49,7 @@ def read_lines(path, what: str = "file") -> List[Tuple[int, List[str]]]:
         line = line.strip()
         if not line or line.startswith("#"):
             continue
-        fields = [f.strip() for f in line.split(",")] if "," in line else line.split()
-        rows.append((number, fields))
+        rows.append((number, _split(line)))
     return rows
 
 
@@ -64,6 +81,34 @@ def read_table(path, columns: Optional[int] = None, min_columns: int = 1, what: 
             raise DatasetError(f"{path}:{number}: {what} row has a field that is not a number: "
                                f"{' '.join(fields)!r}") from None
     return values, np.array([number for number, _ in rows], dtype=int)
+
+
+def read_file_list(path, what: str, base_dir, stamp_divisor: float = 1.0, layout: str = "timestamp filename"):
+    """(timestamps (N,) s, paths) from a list of `timestamp filename` rows (TUM rgb.txt, EuRoC data.csv).
+
+    Timestamps are divided by `stamp_divisor` (1e9 for nanoseconds: float(ns) / 1e9, as evo
+    converts); file names are relative to `base_dir`. Rows must have two fields and increasing timestamps, and every
+    listed file must exist; otherwise DatasetError with the file (and line).
+    """
+    rows = read_lines(path, what)
+    if not rows:
+        raise DatasetError(f"{what} {path} has no rows (expected '{layout}')")
+    stamps, files = np.empty(len(rows)), []
+    for k, (number, fields) in enumerate(rows):
+        try:
+            if len(fields) != 2:
+                raise ValueError
+            stamps[k] = float(fields[0]) / stamp_divisor
+        except ValueError:
+            raise DatasetError(f"{path}:{number}: expected '{layout}', got {' '.join(fields)!r}") from None
+        files.append(Path(base_dir) / fields[1])
+    k = first_bad_row(np.diff(stamps) > 0)
+    if k is not None:
+        raise DatasetError(f"{path}:{rows[k + 1][0]}: timestamps must increase")
+    missing = [f for f in files if not f.is_file()]
+    if missing:
+        raise DatasetError(f"file listed in {path} not found: {missing[0]} ({len(missing)} missing in all)")
+    return stamps, files
 
 
 def first_bad_row(ok: np.ndarray) -> Optional[int]:

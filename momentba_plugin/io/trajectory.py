@@ -21,7 +21,7 @@ import numpy as np
 
 from momentba_plugin.errors import DatasetError, GeometryError
 from momentba_plugin.geometry.lie import check_pose, is_valid_pose, pose_from_tq, pose_to_tq
-from momentba_plugin.io.textfile import first_bad_row, read_lines, read_table
+from momentba_plugin.io.textfile import first_bad_row, first_data_line, read_table
 
 logger = logging.getLogger(__name__)
 
@@ -124,13 +124,12 @@ def read_euroc_csv(path) -> Tuple[np.ndarray, np.ndarray]:
 
 def detect_trajectory_format(path) -> str:
     """'euroc' for comma-separated rows, else 'tum' (8 fields) or 'kitti' (12 fields)."""
-    rows = read_lines(path, "trajectory file")
-    if not rows:
+    number, line = first_data_line(path, "trajectory file")
+    if not line:
         raise DatasetError(f"trajectory file {path} has no data rows")
-    number, fields = rows[0]
-    text = Path(path).read_text(encoding="utf-8-sig")
-    if "," in text.splitlines()[number - 1]:
+    if "," in line:
         return "euroc"
+    fields = line.split()
     if len(fields) == 8:
         return "tum"
     if len(fields) == 12:

@@ -14,13 +14,11 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-import numpy as np
-
 from momentba_plugin.errors import DatasetError
 from momentba_plugin.io.base import Sequence
 from momentba_plugin.io.calibration import camera_from_yaml, make_camera
 from momentba_plugin.io.images import FrameReader, check_image_size
-from momentba_plugin.io.textfile import read_lines
+from momentba_plugin.io.textfile import read_file_list
 from momentba_plugin.io.trajectory import groundtruth_at, match_nearest, read_tum
 
 #: TUM RGB-D colour-camera calibration (vision.in.tum.de/data/datasets/rgbd-dataset/file_formats).
@@ -32,31 +30,6 @@ TUM_CAMERAS = {
     "fr3": dict(fx=535.4, fy=539.2, cx=320.1, cy=247.6, width=640, height=480),
 }
 DEPTH_FACTOR = 5000.0
-
-
-def read_file_list(path, what: str):
-    """(timestamps (N,) s, paths) from a TUM `timestamp filename` list, relative to its folder."""
-    path = Path(path)
-    rows = read_lines(path, what)
-    if not rows:
-        raise DatasetError(f"{what} {path} has no rows")
-    stamps, files = [], []
-    for number, fields in rows:
-        try:
-            if len(fields) != 2:
-                raise ValueError
-            stamps.append(float(fields[0]))
-        except ValueError:
-            raise DatasetError(f"{path}:{number}: expected 'timestamp filename', got {' '.join(fields)!r}") from None
-        files.append(path.parent / fields[1])
-    t = np.array(stamps)
-    bad = np.flatnonzero(~(np.diff(t) > 0))
-    if bad.size:
-        raise DatasetError(f"{path}:{rows[bad[0] + 1][0]}: timestamps must increase")
-    missing = [f for f in files if not f.is_file()]
-    if missing:
-        raise DatasetError(f"file listed in {path} not found: {missing[0]} ({len(missing)} missing in all)")
-    return t, files
 
 
 def tum_camera(root: Path):
@@ -75,7 +48,7 @@ def tum_camera(root: Path):
 def load_tum(path, max_diff: float = 0.02, grey=None) -> Sequence:
     """Load a TUM RGB-D sequence folder (see the module docstring)."""
     root = Path(path)
-    t, image_paths = read_file_list(root / "rgb.txt", "TUM image list")
+    t, image_paths = read_file_list(root / "rgb.txt", "TUM image list", root)
     camera, camera_source = tum_camera(root)
     check_image_size(image_paths[0], camera.width, camera.height)
     gt_path = root / "groundtruth.txt"
@@ -85,7 +58,7 @@ def load_tum(path, max_diff: float = 0.02, grey=None) -> Sequence:
         groundtruth = groundtruth_at(t, t_gt, T_gt, max_diff, gt_path)
     depth_paths = None
     if (root / "depth.txt").is_file():
-        t_depth, files = read_file_list(root / "depth.txt", "TUM depth list")
+        t_depth, files = read_file_list(root / "depth.txt", "TUM depth list", root)
         idx_frame, idx_depth = match_nearest(t, t_depth, max_diff)
         depth_paths = [None] * len(t)
         for i, j in zip(idx_frame, idx_depth):
