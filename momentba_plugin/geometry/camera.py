@@ -211,6 +211,8 @@ class PinholeCamera:
     def distort_points(self, uv_undist) -> np.ndarray:
         """Distorted pixels (N, 2) of ideal pinhole pixels (N, 2) of the same K."""
         uv = _check_points(uv_undist, 2, "distort_points(uv_undist)")
+        if not self.is_distorted:
+            return uv.copy()
         xy_d, _ = self._distort_normalised(self._to_normalised(uv))
         return self._to_pixels(xy_d)
 
@@ -277,12 +279,18 @@ class PinholeCamera:
     def undistort_points(self, uv, return_mask: bool = False):
         """Ideal pinhole pixels (N, 2) of distorted pixels uv (N, 2), same K; exact to ~1e-9 px.
 
+        Where the distortion model folds over (radtan far outside the calibrated field of view),
+        a point has several preimages; Newton's iteration starts at the distorted point itself and
+        only a preimage with det J > 0 counts as converged (in practice the principal point's branch).
+
         Points whose undistortion does not converge (outside the region where the distortion is
         invertible) raise GeometryError, unless ``return_mask`` is set: then returns
         ``(uv_undist, converged)`` and the rows where ``converged`` is False hold the last
         iterate and must not be used.
         """
         uv = _check_points(uv, 2, "undistort_points(uv)")
+        if not self.is_distorted:
+            return (uv.copy(), np.ones(len(uv), dtype=bool)) if return_mask else uv.copy()
         xy, converged = self._undistort_normalised(uv)
         if return_mask:
             return self._to_pixels(xy), converged
