@@ -256,7 +256,7 @@ def associate(t_ref, t_est, max_diff: float = 0.01, offset: float = 0.0) -> Tupl
 
     The shorter list is matched into the longer one (so none of its entries can be paired twice),
     with `offset` (s) added to t_est. Returns (idx_ref, idx_est) int arrays in the order of the
-    shorter list. Both lists must be strictly increasing (as the readers guarantee). Raises
+    shorter list. Both lists must be non-decreasing (as the readers guarantee). Raises
     DatasetError when no pair is within max_diff.
     """
     t_ref = np.asarray(t_ref, dtype=np.float64).ravel()
