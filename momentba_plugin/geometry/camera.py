@@ -85,12 +85,16 @@ def _equidistant(xy: np.ndarray, dist: tuple):
     return s[:, None] * xy, J
 
 
-def _inverse_2x2(J: np.ndarray):
-    """Batched inverse of (N, 2, 2) matrices and their determinants (inverse is 0 where det == 0)."""
-    det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+def _det_2x2(J: np.ndarray) -> np.ndarray:
+    return J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+
+
+def _inverse_2x2(J: np.ndarray) -> np.ndarray:
+    """Batched inverse of (N, 2, 2) matrices (0 where singular; callers check det separately)."""
+    det = _det_2x2(J)
     inv_det = np.where(det != 0.0, 1.0 / np.where(det != 0.0, det, 1.0), 0.0)
     inv = np.stack([np.stack([J[:, 1, 1], -J[:, 0, 1]], -1), np.stack([-J[:, 1, 0], J[:, 0, 0]], -1)], -2)
-    return inv * inv_det[:, None, None], det
+    return inv * inv_det[:, None, None]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -251,12 +255,11 @@ class PinholeCamera:
             active = res_px >= UNDISTORT_TOL_PX
             if not np.any(active):
                 break
-            J_inv, _ = _inverse_2x2(J[active])
+            J_inv = _inverse_2x2(J[active])
             xy[active] -= np.einsum("nij,nj->ni", J_inv, res[active])
             res_a, res_px_a, J_a = self._residual_px(xy[active], xy_d[active])
             res[active], res_px[active], J[active] = res_a, np.nan_to_num(res_px_a, nan=np.inf), J_a
-        det = np.linalg.det(J)
-        converged = (res_px < UNDISTORT_TOL_PX * 100) & np.all(np.isfinite(xy), axis=1) & (det > 0)
+        converged = (res_px < UNDISTORT_TOL_PX * 100) & np.all(np.isfinite(xy), axis=1) & (_det_2x2(J) > 0)
         return np.where(np.isfinite(xy), xy, 0.0), converged
 
     def _undistort_equidistant(self, xy_d: np.ndarray):
@@ -308,8 +311,7 @@ class PinholeCamera:
         xy, converged = self._undistort_normalised(uv)
         _raise_unconverged(converged, uv, "undistortion_jacobian")
         _, J = self._distort_normalised(xy)
-        J_inv, _ = _inverse_2x2(self._jacobian_to_pixels(J))
-        return J_inv
+        return _inverse_2x2(self._jacobian_to_pixels(J))
 
     def unproject(self, uv, depth=None) -> np.ndarray:
         """Camera-frame rays (N, 3) with z = 1 through distorted pixels uv (N, 2), or the points at
