@@ -11,18 +11,23 @@ import numpy as np
 
 
 def camera_points(T_cw: np.ndarray, points: np.ndarray, cam: np.ndarray, pt: np.ndarray) -> np.ndarray:
-    """Camera-frame coordinates (O, 3) of each observation's point."""
-    R = T_cw[cam, :3, :3]
-    return np.einsum("oij,oj->oi", R, points[pt]) + T_cw[cam, :3, 3]
+    """Camera-frame coordinates of each observation's point, observation axis LAST: (3, O).
+
+    Per-observation arrays in this module are "structure of arrays" (components first, O last) so
+    that every elementwise operation runs over long contiguous rows.
+    """
+    R = T_cw[cam, :3, :].transpose(1, 2, 0)          # (3, 4, O)
+    Xw = points[pt].T                                # (3, O)
+    return R[:, 0] * Xw[0] + R[:, 1] * Xw[1] + R[:, 2] * Xw[2] + R[:, 3]
 
 
-def whitened_residuals(Xc: np.ndarray, uv: np.ndarray, U: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """``e = U (uv - pi(Xc))``, (O, 2)."""
+def whitened_residuals(Xc: np.ndarray, uv_t: np.ndarray, U_t: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """``e = U (uv - pi(Xc))``, (2, O); ``uv_t`` (2, O), ``U_t`` = (u00, u01, u11) rows (3, O)."""
     fx, fy, cx, cy = K
-    inv_z = 1.0 / Xc[:, 2]
-    r0 = uv[:, 0] - (fx * Xc[:, 0] * inv_z + cx)
-    r1 = uv[:, 1] - (fy * Xc[:, 1] * inv_z + cy)
-    return np.stack([U[:, 0, 0] * r0 + U[:, 0, 1] * r1, U[:, 1, 1] * r1], axis=1)
+    inv_z = 1.0 / Xc[2]
+    r0 = uv_t[0] - (fx * Xc[0] * inv_z + cx)
+    r1 = uv_t[1] - (fy * Xc[1] * inv_z + cy)
+    return np.stack([U_t[0] * r0 + U_t[1] * r1, U_t[2] * r1])
 
 
 def huber_rho(s: np.ndarray, k: float) -> np.ndarray:
@@ -41,36 +46,43 @@ def huber_weights(s: np.ndarray, k: float) -> np.ndarray:
     return np.where(e <= k, 1.0, k / np.maximum(e, 1e-300))
 
 
-def whitened_jacobians(Xc: np.ndarray, R: np.ndarray, U: np.ndarray, K: np.ndarray):
-    """Jacobians of e w.r.t. the pose twist (O, 2, 6) and the world point (O, 2, 3).
+def whitened_jacobians(Xc: np.ndarray, R_t: np.ndarray, U_t: np.ndarray, K: np.ndarray):
+    """Jacobians of e w.r.t. the pose twist, (2, 6, O), and the world point, (2, 3, O).
 
-    ``de/ddelta = -U dpi/dXc [I, -[Xc]_x]``, ``de/dX = -U dpi/dXc R`` (R = R_cw of each observation).
+    ``de/ddelta = -U dpi/dXc [I, -[Xc]_x]``, ``de/dX = -U dpi/dXc R``; ``R_t`` (3, 3, O) is R_cw of
+    each observation.
     """
     fx, fy, _, _ = K
-    x, y, z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
+    x, y, z = Xc
     iz = 1.0 / z
-    # dpi/dXc rows: [fx/z, 0, -fx x/z^2], [0, fy/z, -fy y/z^2]; A = -U dpi/dXc (O, 2, 3)
-    A = np.empty((len(z), 2, 3))
-    u00, u01, u11 = U[:, 0, 0], U[:, 0, 1], U[:, 1, 1]
+    u00, u01, u11 = U_t
     p0x, p0z = fx * iz, -fx * x * iz * iz
     p1y, p1z = fy * iz, -fy * y * iz * iz
-    A[:, 0, 0] = -u00 * p0x
-    A[:, 0, 1] = -u01 * p1y
-    A[:, 0, 2] = -(u00 * p0z + u01 * p1z)
-    A[:, 1, 0] = 0.0
-    A[:, 1, 1] = -u11 * p1y
-    A[:, 1, 2] = -u11 * p1z
-    Jc = np.empty((len(z), 2, 6))
-    Jc[:, :, :3] = A
-    # A (-[Xc]_x) row-wise: -(a x Xc) = Xc x a
-    Jc[:, :, 3:] = np.cross(Xc[:, None, :], A)
-    Jp = A @ R
+    n = z.size
+    # A = -U dpi/dXc, (2, 3, O); dpi/dXc rows: [fx/z, 0, -fx x/z^2], [0, fy/z, -fy y/z^2]
+    A = np.empty((2, 3, n))
+    A[0, 0] = -u00 * p0x
+    A[0, 1] = -u01 * p1y
+    A[0, 2] = -(u00 * p0z + u01 * p1z)
+    A[1, 0] = 0.0
+    A[1, 1] = -u11 * p1y
+    A[1, 2] = -u11 * p1z
+    Jc = np.empty((2, 6, n))
+    Jc[:, :3] = A
+    # rotation columns: A (-[Xc]_x), row-wise Xc x a
+    Jc[:, 3] = y * A[:, 2] - z * A[:, 1]
+    Jc[:, 4] = z * A[:, 0] - x * A[:, 2]
+    Jc[:, 5] = x * A[:, 1] - y * A[:, 0]
+    Jp = A[:, 0, None] * R_t[0] + A[:, 1, None] * R_t[1] + A[:, 2, None] * R_t[2]
     return Jc, Jp
 
 
-def cost(T_cw, points, cam, pt, uv, U, K, k, active=None) -> float:
-    """Total Huber cost sum_i rho(e_i) over the active observations (all when None)."""
-    Xc = camera_points(T_cw, points, cam, pt)
-    e = whitened_residuals(Xc, uv, U, K)
-    rho = huber_rho(np.einsum("oi,oi->o", e, e), k)
-    return float(rho.sum() if active is None else rho[active].sum())
+def whitening_rows(U: np.ndarray) -> np.ndarray:
+    """(O, 2, 2) upper factors -> their three non-zero entries as rows (3, O)."""
+    return np.stack([U[:, 0, 0], U[:, 0, 1], U[:, 1, 1]])
+
+
+def cost(T_cw, points, cam, pt, uv, U, K, k) -> float:
+    """Total Huber cost sum_i rho(e_i); ``uv`` (O, 2), ``U`` (O, 2, 2) as in `Problem`."""
+    e = whitened_residuals(camera_points(T_cw, points, cam, pt), uv.T, whitening_rows(U), K)
+    return float(huber_rho((e * e).sum(0), k).sum())

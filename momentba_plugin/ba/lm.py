@@ -16,7 +16,7 @@ import numpy as np
 
 from momentba_plugin.ba import jacobians as jac
 from momentba_plugin.ba.problem import MIN_DEPTH, Problem, build_problem
-from momentba_plugin.ba.schur import ReducedSystem, Structure, assemble, damping_diagonals, observation_blocks
+from momentba_plugin.ba.schur import ReducedSystem, Structure, assemble_gauss_newton, damping_diagonals
 from momentba_plugin.errors import SolverError
 from momentba_plugin.geometry.lie import se3_exp
 
@@ -67,10 +67,12 @@ class _State:
 
     def __init__(self, prob: Problem, active: np.ndarray):
         self.prob = prob
-        self.active = np.flatnonzero(active)
         p = prob
+        # active observations ordered by point (then camera): point sums need no gather
+        idx = np.flatnonzero(active)
+        self.active = idx[np.lexsort((p.cam[idx], p.pt[idx]))]
         self.cam, self.pt = p.cam[self.active], p.pt[self.active]
-        self.uv, self.U = p.uv[self.active], p.U[self.active]
+        self.uv_t, self.U_t = p.uv[self.active].T.copy(), jac.whitening_rows(p.U[self.active])
         # a free camera / point without any active observation is held fixed (nothing constrains it)
         seen_c = np.bincount(self.cam, minlength=len(p.T_cw)) > 0
         seen_p = np.bincount(self.pt, minlength=len(p.points)) > 0
@@ -85,19 +87,19 @@ class _State:
     def evaluate(self, T, X):
         """(cost, s = e^2 per active observation, min depth)."""
         Xc = jac.camera_points(T, X, self.cam, self.pt)
-        e = jac.whitened_residuals(Xc, self.uv, self.U, self.prob.K)
-        s = np.einsum("oi,oi->o", e, e)
-        return float(jac.huber_rho(s, self.prob.huber_k).sum()), s, Xc[:, 2].min(initial=np.inf)
+        e = jac.whitened_residuals(Xc, self.uv_t, self.U_t, self.prob.K)
+        s = (e * e).sum(0)
+        return float(jac.huber_rho(s, self.prob.huber_k).sum()), s, Xc[2].min(initial=np.inf)
 
     def linearize(self, T, X, weighted: bool = True):
         """Normal equations of the IRLS-weighted Gauss-Newton model at (T, X)."""
         Xc = jac.camera_points(T, X, self.cam, self.pt)
-        e = jac.whitened_residuals(Xc, self.uv, self.U, self.prob.K)
-        Jc, Jp = jac.whitened_jacobians(Xc, T[self.cam, :3, :3], self.U, self.prob.K)
+        e = jac.whitened_residuals(Xc, self.uv_t, self.U_t, self.prob.K)
+        Jc, Jp = jac.whitened_jacobians(Xc, T[self.cam, :3, :3].transpose(1, 2, 0), self.U_t, self.prob.K)
         if weighted and np.isfinite(self.prob.huber_k):
-            sw = np.sqrt(jac.huber_weights(np.einsum("oi,oi->o", e, e), self.prob.huber_k))
-            e, Jc, Jp = e * sw[:, None], Jc * sw[:, None, None], Jp * sw[:, None, None]
-        return assemble(self.structure, *observation_blocks(Jc, Jp, e))
+            sw = np.sqrt(jac.huber_weights((e * e).sum(0), self.prob.huber_k))
+            e, Jc, Jp = e * sw, Jc * sw, Jp * sw
+        return assemble_gauss_newton(self.structure, Jc, Jp, e)
 
     def apply(self, T, X, dc, dp):
         T_new, X_new = T.copy(), X.copy()
@@ -160,7 +162,7 @@ def _classify(prob: Problem, state: _State, T, X, threshold: float) -> np.ndarra
     _, s, _ = state.evaluate(T, X)
     Xc = jac.camera_points(T, X, state.cam, state.pt)
     good = np.zeros(len(prob.cam), dtype=bool)
-    good[state.active] = (s <= threshold) & (Xc[:, 2] > MIN_DEPTH)
+    good[state.active] = (s <= threshold) & (Xc[2] > MIN_DEPTH)
     return good
 
 

@@ -20,12 +20,17 @@ PIVOT_RTOL = 1e-12
 
 
 class Segments:
-    """Sum of per-observation values into ``n`` groups given group ids (sort once + reduceat)."""
+    """Sum per-observation values (observation axis last) into ``n`` groups: sort once + reduceat.
 
-    def __init__(self, ids: np.ndarray, n: int):
+    ``rows``: which observations take part; ``ids``: their group ids.
+    """
+
+    def __init__(self, rows: np.ndarray, ids: np.ndarray, n: int):
         self.n = n
-        self.order = np.argsort(ids, kind="stable")
-        sorted_ids = ids[self.order]
+        order = np.argsort(ids, kind="stable")
+        self.take = rows[order]
+        self.identity = bool(self.take.size == rows.size and np.array_equal(self.take, np.arange(rows.size)))
+        sorted_ids = ids[order]
         if sorted_ids.size:
             self.starts = np.flatnonzero(np.r_[True, sorted_ids[1:] != sorted_ids[:-1]])
             self.present = sorted_ids[self.starts]
@@ -33,10 +38,26 @@ class Segments:
             self.starts = np.zeros(0, dtype=np.int64)
             self.present = np.zeros(0, dtype=np.int64)
 
+    def gram(self, J: np.ndarray, e: np.ndarray):
+        """Per group ``sum_o J[:, :, o]^T J[:, :, o]`` and ``J^T e`` by one BLAS product per group
+        (a loop over groups, i.e. cameras, never over observations). J (2, d, O), e (2, O)."""
+        d = J.shape[1]
+        H, g = np.zeros((self.n, d, d)), np.zeros((self.n, d))
+        Js = J if self.identity else J[:, :, self.take]
+        es = e if self.identity else e[:, self.take]
+        ends = np.r_[self.starts[1:], Js.shape[2]]
+        for gid, a, b in zip(self.present, self.starts, ends):
+            A0, A1 = Js[0, :, a:b], Js[1, :, a:b]
+            H[gid] = A0 @ A0.T + A1 @ A1.T
+            g[gid] = A0 @ es[0, a:b] + A1 @ es[1, a:b]
+        return H, g
+
     def sum(self, values: np.ndarray) -> np.ndarray:
-        out = np.zeros((self.n,) + values.shape[1:])
+        """values (..., O) -> sums (n, ...)."""
+        out = np.zeros((self.n,) + values.shape[:-1])
         if self.starts.size:
-            out[self.present] = np.add.reduceat(values[self.order], self.starts, axis=0)
+            v = values if self.identity else values[..., self.take]
+            out[self.present] = np.moveaxis(np.add.reduceat(v, self.starts, axis=-1), -1, 0)
         return out
 
 
@@ -45,6 +66,8 @@ class Structure:
     """Which observations touch which free unknowns; fixed for one set of active observations.
 
     ``fc``/``fp`` (O,): free camera / point id of each active observation, -1 when fixed.
+    ``g_index`` (3, 6, B): flat positions in the dense, point-major (3P, 6F) matrix G^T of each
+    entry of the cross blocks.
     """
 
     n_cam: int
@@ -55,23 +78,26 @@ class Structure:
     pt_seg: Segments
     cross: np.ndarray          # observations with both a free camera and a free point
     duplicates: bool           # some (camera, point) pair observed twice
+    g_index: np.ndarray
 
     @classmethod
     def build(cls, fc: np.ndarray, fp: np.ndarray, n_cam: int, n_pt: int) -> "Structure":
         cam_obs = np.flatnonzero(fc >= 0)
         pt_obs = np.flatnonzero(fp >= 0)
         cross = np.flatnonzero((fc >= 0) & (fp >= 0))
-        key = fc[cross] * max(n_pt, 1) + fp[cross]
-        s = cls(n_cam, n_pt, fc, fp, Segments(fc[cam_obs], n_cam), Segments(fp[pt_obs], n_pt), cross,
-                bool(np.unique(key).size < key.size))
-        s.cam_obs, s.pt_obs = cam_obs, pt_obs
-        return s
+        bc, bp = fc[cross], fp[cross]
+        key = bc * max(n_pt, 1) + bp
+        rows = 3 * bp[None, None, :] + np.arange(3)[:, None, None]
+        cols = 6 * bc[None, None, :] + np.arange(6)[None, :, None]
+        return cls(n_cam, n_pt, fc, fp, Segments(cam_obs, fc[cam_obs], n_cam), Segments(pt_obs, fp[pt_obs], n_pt),
+                   cross, bool(np.unique(key).size < key.size), rows * (6 * n_cam) + cols)
 
 
 @dataclass
 class NormalEquations:
-    """Assembled blocks: Hcc (F, 6, 6), gc (F, 6), Hpp (P, 3, 3), gp (P, 3), Hcp (B, 6, 3) over
-    ``structure.cross``. ``g`` is the gradient of the cost; the LM step solves (H + lam D) d = -g."""
+    """Assembled blocks: Hcc (F, 6, 6), gc (F, 6), Hpp (P, 3, 3), gp (P, 3), and the per-observation
+    cross blocks Hcp (6, 3, B) over ``structure.cross``. ``g`` is the gradient of the cost; the LM
+    step solves (H + lam D) d = -g."""
 
     structure: Structure
     Hcc: np.ndarray
@@ -81,18 +107,34 @@ class NormalEquations:
     Hcp: np.ndarray
 
 
+def _outer_sum(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """sum_k A[k, :, None] B[k, None, :] over the residual rows k; (2, a, O), (2, b, O) -> (a, b, O)."""
+    return A[0, :, None] * B[0, None] + A[1, :, None] * B[1, None]
+
+
 def observation_blocks(Jc: np.ndarray, Jp: np.ndarray, e: np.ndarray):
-    """Per-observation Gauss-Newton blocks J^T J and gradients J^T e of (weighted, whitened) rows."""
-    JcT = np.swapaxes(Jc, 1, 2)
-    JpT = np.swapaxes(Jp, 1, 2)
-    return JcT @ Jc, JcT @ Jp, JpT @ Jp, (JcT @ e[:, :, None])[..., 0], (JpT @ e[:, :, None])[..., 0]
+    """Per-observation Gauss-Newton blocks J^T J and gradients J^T e of (weighted, whitened) rows.
+
+    Jc (2, 6, O), Jp (2, 3, O), e (2, O) -> Hcc (6, 6, O), Hcp (6, 3, O), Hpp (3, 3, O), gc (6, O), gp (3, O).
+    """
+    return (_outer_sum(Jc, Jc), _outer_sum(Jc, Jp), _outer_sum(Jp, Jp),
+            Jc[0] * e[0] + Jc[1] * e[1], Jp[0] * e[0] + Jp[1] * e[1])
+
+
+def assemble_gauss_newton(structure: Structure, Jc: np.ndarray, Jp: np.ndarray, e: np.ndarray) -> NormalEquations:
+    """Normal equations J^T J, J^T e from whitened (and IRLS-weighted) Jacobians, observation axis last."""
+    s = structure
+    Hcc, gc = s.cam_seg.gram(Jc, e)
+    Jpx, Jcx = Jp[..., s.cross], Jc[..., s.cross]
+    return NormalEquations(s, Hcc, gc, s.pt_seg.sum(_outer_sum(Jp, Jp)), s.pt_seg.sum(Jp[0] * e[0] + Jp[1] * e[1]),
+                           _outer_sum(Jcx, Jpx))
 
 
 def assemble(structure: Structure, Hcc_o, Hcp_o, Hpp_o, gc_o, gp_o) -> NormalEquations:
-    """Sum per-observation blocks (arrays over all active observations) into the normal equations."""
+    """Sum per-observation blocks (observation axis last, all active observations) into the system."""
     s = structure
-    return NormalEquations(s, s.cam_seg.sum(Hcc_o[s.cam_obs]), s.cam_seg.sum(gc_o[s.cam_obs]),
-                           s.pt_seg.sum(Hpp_o[s.pt_obs]), s.pt_seg.sum(gp_o[s.pt_obs]), Hcp_o[s.cross])
+    return NormalEquations(s, s.cam_seg.sum(Hcc_o), s.cam_seg.sum(gc_o), s.pt_seg.sum(Hpp_o), s.pt_seg.sum(gp_o),
+                           Hcp_o[..., s.cross])
 
 
 def cholesky3_inverse(H: np.ndarray):
@@ -151,18 +193,20 @@ class ReducedSystem:
         self.singular_points = ~ok
         self.F, self.P = F, P
         if F == 0:
-            self.G = np.zeros((0, 3 * P))
+            self.Gt = np.zeros((3 * P, 0))
             self.factor = None
             return
-        bc, bp = s.fc[s.cross], s.fp[s.cross]
-        G_obs = ne.Hcp @ np.swapaxes(self.Linv[bp], 1, 2)
-        G = np.zeros((F, 6, P, 3))
+        Lb = np.ascontiguousarray(self.Linv[s.fp[s.cross]].transpose(1, 2, 0))  # (3, 3, B): Lb[b, m]
+        Hcp = ne.Hcp
+        # G^T blocks L^-1 Hcp^T, (3, 6, B)
+        Gt_obs = Lb[:, 0, None] * Hcp[None, :, 0] + Lb[:, 1, None] * Hcp[None, :, 1] + Lb[:, 2, None] * Hcp[None, :, 2]
+        Gt = np.zeros(18 * F * P)
         if s.duplicates:
-            np.add.at(G, (bc, slice(None), bp, slice(None)), G_obs)
+            np.add.at(Gt, s.g_index, Gt_obs)
         else:
-            G[bc, :, bp, :] = G_obs
-        self.G = G.reshape(6 * F, 3 * P)
-        S = -(self.G @ self.G.T)
+            Gt[s.g_index] = Gt_obs
+        self.Gt = Gt.reshape(3 * P, 6 * F)
+        S = -(self.Gt.T @ self.Gt)
         blocks = S.reshape(F, 6, F, 6)
         ar = np.arange(F)
         blocks[ar, :, ar, :] += Hcc
@@ -175,8 +219,8 @@ class ReducedSystem:
         """Solve for the right-hand sides rc (F, 6), rp (P, 3); returns (dc (F, 6), dp (P, 3))."""
         z = np.einsum("pij,pj->pi", self.Linv, rp)
         if self.F:
-            dc = scipy.linalg.cho_solve(self.factor, rc.ravel() - self.G @ z.ravel(), check_finite=False)
-            z = z - (self.G.T @ dc).reshape(self.P, 3)
+            dc = scipy.linalg.cho_solve(self.factor, rc.ravel() - self.Gt.T @ z.ravel(), check_finite=False)
+            z = z - (self.Gt @ dc).reshape(self.P, 3)
             dc = dc.reshape(self.F, 6)
         else:
             dc = np.zeros((0, 6))

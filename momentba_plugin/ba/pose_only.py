@@ -1,0 +1,133 @@
+"""Pose-only optimisation for tracking (`solve_pose`), the equivalent of ORB-SLAM's PoseOptimization.
+
+One ``T_cw`` (world -> camera) against fixed world points with the same whitened, Huber-weighted
+residuals as the BA. Schedule: ``rounds`` rounds of ``iters_per_round`` LM iterations, each round
+starting from the initial pose on the current inliers; after each round every observation (outliers
+too) is re-classified by chi^2 = e^2 <= huber and positive depth; the robust kernel is dropped for
+the last two rounds (as ORB-SLAM does from round 3 on).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from momentba_plugin.ba import jacobians as jac
+from momentba_plugin.ba.problem import MIN_DEPTH, build_problem
+from momentba_plugin.errors import SolverError
+from momentba_plugin.geometry.lie import se3_exp
+
+#: ORB-SLAM stops the schedule when fewer inliers than this remain.
+MIN_INLIERS = 10
+
+
+@dataclass
+class PoseResult:
+    """``T_cw`` (4, 4) solution; ``inliers`` (N,) after the last round; ``cost`` the Huber cost over
+    the inliers (DESIGN.md convention); ``cov`` (6, 6) covariance of the left twist (or None)."""
+
+    T_cw: np.ndarray
+    inliers: np.ndarray
+    cost: float
+    iterations: int
+    n_inliers: int
+    time_s: float
+    message: str = ""
+    cov: np.ndarray | None = None
+
+
+def _linear_system(T, Xw_t, uv_t, U_t, K, k):
+    """(H (6, 6), g (6,), cost) of the IRLS-weighted Gauss-Newton model over the given observations."""
+    R = T[:3, :3]
+    Xc = R @ Xw_t + T[:3, 3:4]
+    e = jac.whitened_residuals(Xc, uv_t, U_t, K)
+    s = (e * e).sum(0)
+    Jc, _ = jac.whitened_jacobians(Xc, np.broadcast_to(R[:, :, None], (3, 3, Xc.shape[1])), U_t, K)
+    sw = np.sqrt(jac.huber_weights(s, k))
+    A = (Jc * sw).transpose(1, 0, 2).reshape(6, -1)
+    return A @ A.T, A @ (e * sw).ravel(), float(jac.huber_rho(s, k).sum())
+
+
+def _chi2_and_depth(T, Xw_t, uv_t, U_t, K):
+    Xc = T[:3, :3] @ Xw_t + T[:3, 3:4]
+    e = jac.whitened_residuals(Xc, uv_t, U_t, K)
+    return (e * e).sum(0), Xc[2]
+
+
+def _lm(T, Xw_t, uv_t, U_t, K, k, iters):
+    """At most ``iters`` LM iterations on the 6-dof pose; returns (T, iterations done)."""
+    lam = 1e-5
+    H, g, cost = _linear_system(T, Xw_t, uv_t, U_t, K, k)
+    for it in range(1, iters + 1):
+        D = np.clip(np.diag(H), 1e-6, 1e32)
+        for _ in range(10):
+            try:
+                d = np.linalg.solve(H + lam * np.diag(D), -g)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            T_new = se3_exp(d) @ T
+            _, depth = _chi2_and_depth(T_new, Xw_t, uv_t, U_t, K)
+            H_new, g_new, cost_new = _linear_system(T_new, Xw_t, uv_t, U_t, K, k)
+            if depth.min(initial=np.inf) > MIN_DEPTH and cost_new < cost:
+                T, H, g, lam = T_new, H_new, g_new, max(lam / 3.0, 1e-12)
+                rel = (cost - cost_new) / max(cost, 1e-300)
+                cost = cost_new
+                if rel < 1e-10 or np.linalg.norm(d) < 1e-12:
+                    return T, it
+                break
+            lam *= 10.0
+        else:
+            return T, it
+    return T, iters
+
+
+def solve_pose(T_cw, points_w, uv, info, K, *, huber=5.991, rounds=4, iters_per_round=10,
+               invalid_info="raise", compute_covariance=False) -> PoseResult:
+    """Optimise one pose ``T_cw`` (4, 4) against world points (N, 3) seen at undistorted pixels
+    ``uv`` (N, 2) with information ``info`` (N, 2, 2) = Sigma^-1; ``K`` = (fx, fy, cx, cy).
+
+    Returns a `PoseResult`; with fewer than 3 usable observations a SolverError (6 unknowns).
+    """
+    t0 = time.perf_counter()
+    T0 = np.asarray(T_cw, dtype=np.float64)
+    if T0.shape != (4, 4):
+        raise SolverError(f"T_cw: expected one 4x4 pose, got shape {T0.shape}")
+    n = np.asarray(uv).shape[0] if np.ndim(uv) == 2 else -1
+    prob = build_problem(T0[None], points_w, np.zeros(max(n, 0), dtype=np.int64), np.arange(max(n, 0)), uv, info, K,
+                         fixed=(), huber=huber, invalid_info=invalid_info)
+    if prob.points.shape[0] != prob.uv.shape[0]:
+        raise SolverError(f"points_w: expected one point per observation ({prob.uv.shape[0]}), got {prob.points.shape[0]}")
+    usable = prob.valid
+    if usable.sum() < 3:
+        raise SolverError(f"solve_pose: {int(usable.sum())} usable observations (valid information, in front of "
+                          "the camera); at least 3 are needed for 6 pose unknowns")
+    threshold = huber if (huber is not None and np.isfinite(huber)) else np.inf
+    Xw_t, uv_t, U_t, Kv = prob.points.T, prob.uv.T, jac.whitening_rows(prob.U), prob.K
+    inliers = usable.copy()
+    T, total = T0.copy(), 0
+    for r in range(rounds):
+        k = prob.huber_k if r < 2 else np.inf
+        sel = np.flatnonzero(inliers)
+        T, it = _lm(T0.copy(), Xw_t[:, sel], uv_t[:, sel], U_t[:, sel], Kv, k, iters_per_round)
+        total += it
+        chi2, depth = _chi2_and_depth(T, Xw_t, uv_t, U_t, Kv)
+        inliers = usable & (chi2 <= threshold) & (depth > MIN_DEPTH)
+        if inliers.sum() < MIN_INLIERS:
+            break
+    sel = np.flatnonzero(inliers)
+    cov = None
+    msg = f"{int(usable.sum() - inliers.sum())} of {int(usable.sum())} usable observations are outliers"
+    if sel.size:
+        H, _, cost = _linear_system(T, Xw_t[:, sel], uv_t[:, sel], U_t[:, sel], Kv, prob.huber_k)
+        if compute_covariance:
+            try:
+                cov = np.linalg.inv(np.linalg.cholesky(H)).T @ np.linalg.inv(np.linalg.cholesky(H))
+            except np.linalg.LinAlgError:
+                msg += "; pose Hessian singular, no covariance"
+    else:
+        cost = 0.0
+        msg += "; no inliers left"
+    return PoseResult(T_cw=T, inliers=inliers, cost=cost, iterations=total, n_inliers=int(inliers.sum()),
+                      time_s=time.perf_counter() - t0, message=msg, cov=cov)
