@@ -6,8 +6,10 @@ the solution the gradient of E in the left-twist chart vanishes, ``grad_X E(X*, 
 
     dL/dtheta = -v^T d(grad_X E)/dtheta,   with   H v = dL/dX*,
 
-H the Hessian of E at X* (Gauss-Newton with IRLS Huber weights, the default as the design asks, or
-the exact one with ``hessian="exact"``), solved through the same Schur structure as the forward with
+H the Hessian of E at X* -- by default the exact one (per-observation 9x9 blocks from torch.func,
+residual curvature and Huber rho'' included); ``hessian="gauss_newton"`` uses the IRLS-weighted
+J^T W J instead, which is exact only at zero residual (about 4% gradient error at typical pixel
+noise on the test problems) -- solved through the same Schur structure as the forward with
 no damping. ``v^T grad_X E`` is linear in v and, since the Jacobian of the residuals does not depend
 on (uv, info), it is ``sum_i w_i r_i^T W_i (J_i v)``: one scalar on a small torch graph, one
 backward call. A returned pose ``T = exp(delta) T*`` gives ``dL/ddelta`` from ``A = dL/dT T*^T``:
@@ -197,7 +199,7 @@ def _trouble(spec, message: str, forward: bool = False):
 
 
 def ba_layer(T_cw, points, cam_idx, pt_idx, uv, info, K, *, fixed=(0, 1), fixed_points=None, huber=5.991,
-             max_iters=100, reject_outliers=False, hessian="gauss_newton", strict=False, report=None,
+             max_iters=100, reject_outliers=False, hessian="exact", strict=False, report=None,
              max_condition=1e12, refuse_nonconverged=True, ftol=1e-12):
     """BA on torch tensors; returns (T_cw (M, 4, 4), points (P, 3)) differentiable in ``uv`` (O, 2)
     and ``info`` (O, 2, 2) by implicit differentiation (see the module docstring).
@@ -206,7 +208,7 @@ def ba_layer(T_cw, points, cam_idx, pt_idx, uv, info, K, *, fixed=(0, 1), fixed_
     defaults to two poses: monocular BA has a 7-dof gauge. Problems (non-converged forward, singular or
     ill-conditioned Hessian, non-finite values) raise SolverError when ``strict``, else warn
     (`BAGradientWarning`), give zero gradients and are recorded in ``report`` (a `BALayerReport`).
-    ``hessian``: "gauss_newton" (IRLS-weighted J^T W J, exact at zero residual) or "exact".
+    ``hessian``: "exact" (default) or "gauss_newton" (IRLS-weighted J^T W J, exact at zero residual).
     """
     if hessian not in ("gauss_newton", "exact"):
         raise SolverError(f"hessian: expected 'gauss_newton' or 'exact', got {hessian!r}")
