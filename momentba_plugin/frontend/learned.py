@@ -1,0 +1,90 @@
+"""The `learned` similarity: the shipped DescriptorNet, run once per image and pyramid level;
+response = correlation of the reference descriptor with the descriptor map over each window.
+
+Weights load from the package (`momentba_plugin/weights/descriptor_net.pt` + `.yaml`, via
+importlib.resources, offline) or from a folder written by `momentba train descriptors`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+from momentba_plugin.errors import ConfigError
+from momentba_plugin.frontend.correlation import correlate, make_windows, sample_descriptors
+from momentba_plugin.frontend.network import STRIDE, DescriptorNet, NetworkConfig, channels_last_unit
+from momentba_plugin.frontend.pyramid import build_pyramid
+
+WEIGHTS_FILE = "descriptor_net.pt"
+CONFIG_FILE = "descriptor_net.yaml"
+
+
+def load_network(weights_dir=None):
+    """(DescriptorNet in eval mode, its YAML metadata dict) from `weights_dir` or the package."""
+    if weights_dir is None:
+        root = resources.files("momentba_plugin.weights")
+    else:
+        root = Path(weights_dir)
+    weights, config = root / WEIGHTS_FILE, root / CONFIG_FILE
+    if not (weights.is_file() and config.is_file()):
+        raise ConfigError(f"learned tracker: weights not found ({weights}, {config}); "
+                          f"train them with `momentba train descriptors --out DIR` and pass weights=DIR")
+    with config.open("r") as f:
+        meta = yaml.safe_load(f)
+    try:
+        net = DescriptorNet(NetworkConfig(**meta["network"]))
+        with weights.open("rb") as f:
+            net.load_state_dict(torch.load(f, map_location="cpu", weights_only=True))
+    except (KeyError, TypeError, RuntimeError) as exc:
+        raise ConfigError(f"{config} / {weights}: do not describe a DescriptorNet ({exc})") from exc
+    return net.eval(), meta
+
+
+@dataclass
+class LearnedLevel:
+    """One pyramid level of a prepared image: descriptor rows (h*w, D) unit length, map and image shape."""
+
+    desc: np.ndarray
+    map_shape: tuple
+    image_shape: tuple
+    score: np.ndarray  #: (h, w) sigmoid keypoint score (computed on level 0 only; others empty)
+
+
+class LearnedSimilarity:
+    """Backend of SimilarityTracker(kind="learned")."""
+
+    name = "learned"
+    default_min_score = 0.5  #: minimum descriptor cosine at the peak
+
+    def __init__(self, weights=None, threads: int = 2):
+        self.net, self.meta = load_network(weights)
+        self.default_tau = float(self.meta["tau"])
+        self.threads = int(threads)
+
+    def prepare(self, grey, levels: int):
+        torch.set_num_threads(self.threads)
+        out = []
+        with torch.inference_mode():
+            for i, img in enumerate(build_pyramid(grey, levels)):
+                score, desc = self.net(torch.from_numpy(img)[None, None])
+                s = torch.sigmoid(score[0, 0]).numpy() if i == 0 else np.zeros((0, 0), np.float32)
+                out.append(LearnedLevel(channels_last_unit(desc), tuple(desc.shape[-2:]), img.shape, s))
+        return out
+
+    def num_levels(self, prepared) -> int:
+        return len(prepared)
+
+    def responses(self, ref, cur, level, ref_points, centres, radius):
+        r, c = ref[level], cur[level]
+        ref_desc = sample_descriptors(r.desc, ref_points, STRIDE, r.map_shape)
+        win = make_windows(centres, radius, STRIDE, c.map_shape, c.image_shape)
+        resp = correlate(c.desc, ref_desc.astype(np.float32), win)
+        return torch.from_numpy(np.ascontiguousarray(resp, dtype=np.float32)), torch.from_numpy(win.valid)
+
+    def detection_score(self, prepared, texture):
+        """(sigmoid score-head map at 1/2 resolution, stride 2); `texture` is unused here."""
+        return prepared[0].score, STRIDE

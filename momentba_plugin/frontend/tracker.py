@@ -1,0 +1,210 @@
+"""SimilarityTracker: detection, coarse-to-fine tracking with full response maps, moment covariances.
+
+    tracker = SimilarityTracker(kind="learned" | "ncc", num_features=1000, covariance="anisotropic", **options)
+    kps = tracker.detect(image)                                   # (N, 2) (u, v) px
+    res = tracker.track(ref_image, cur_image, kps, predicted=None)  # TrackResult
+
+Tracking, per keypoint: start at `predicted` (or the keypoint itself); on each coarser pyramid level
+(coarsest first) search a (2*coarse_radius+1)^2 window and move the centre to the sub-pixel peak;
+at full resolution compute the final (2*search_radius+1)^2 map (41x41 by default), which gives the
+match mu, the score (peak value) and the covariance (`momentba_plugin.covariance`, cells cut by the
+image border masked). A track is valid when its peak >= min_score, its map is informative and its
+peak is not on the map edge, and the reverse search (current -> reference, a (2*fb_radius+1)^2 window
+around the reference keypoint) comes back within fb_threshold px.
+
+Per-image work (pyramid, network) is cached: `prepare(image)` returns a handle that `track` and
+`detect` accept in place of the array; plain arrays are also remembered in a small LRU keyed by
+id(image) (the cache keeps a reference, so the id cannot be reused while cached). A VO that passes
+the same array object for frame k as `cur_image` and then as `ref_image` processes it once. Do not
+modify an array in place after passing it (or pass a fresh `prepare` handle).
+"""
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+
+from momentba_plugin.covariance import CovFlag, make_covariance, subpixel_peak
+from momentba_plugin.errors import ConfigError
+from momentba_plugin.frontend.detector import DetectorOptions, select_keypoints, shi_tomasi_score
+from momentba_plugin.frontend.image import to_grey_float32
+from momentba_plugin.frontend.result import TrackResult
+
+log = logging.getLogger(__name__)
+
+KINDS = ("learned", "ncc")
+
+
+@dataclass(frozen=True)
+class TrackerOptions:
+    """Every option of SimilarityTracker (all have defaults; unknown names are a ConfigError).
+
+    search_radius: final map half-size, px (20 -> 41x41). coarse_radius: half-size on coarser levels,
+    in that level's px. levels: pyramid levels including full resolution (3: searches reach about
+    +-(4+2)*coarse_radius + search_radius = +-92 px). fb_radius / fb_threshold: reverse-check window
+    half-size and tolerance, px (fb_threshold <= 0 disables the check). min_score: peak similarity of
+    a valid track (None: the kind's default). tau: softmax temperature (None: the kind's calibrated
+    value). sigma_w, eig_min, eig_max: covariance window (px) and eigenvalue clamp (px^2).
+    patch_radius: NCC patch half-size. weights: folder with trained weights (None: the shipped ones).
+    threads: torch threads. cache_size: prepared images kept. nms_radius, border, min_texture:
+    detector NMS radius (score-map cells), border margin (px), and the Shi-Tomasi level below which
+    no keypoint is placed (a blank image gives none).
+    """
+
+    search_radius: int = 20
+    coarse_radius: int = 12
+    levels: int = 3
+    fb_radius: int = 6
+    fb_threshold: float = 1.0
+    min_score: float | None = None
+    tau: float | None = None
+    sigma_w: float = 15.0
+    eig_min: float = 0.01
+    eig_max: float = 100.0
+    patch_radius: int = 4
+    weights: str | None = None
+    threads: int = 2
+    cache_size: int = 4
+    nms_radius: int = 2
+    border: int = 8
+    min_texture: float = 1e-4
+
+    def __post_init__(self):
+        for name in ("search_radius", "coarse_radius", "levels", "fb_radius", "patch_radius", "threads", "cache_size"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ConfigError(f"SimilarityTracker option {name}: expected an integer >= 1, got {value!r}")
+
+
+@dataclass
+class PreparedImage:
+    """Per-image work of a tracker: the grey image and the backend's pyramid/features."""
+
+    grey: np.ndarray
+    features: object
+    kind: str
+
+
+class SimilarityTracker:
+    """See the module docstring. kind: 'learned' | 'ncc'; covariance: 'anisotropic' | 'isotropic' |
+    'constant' | 'structure'; options: `TrackerOptions` fields."""
+
+    def __init__(self, kind: str = "learned", num_features: int = 1000, covariance: str = "anisotropic", **options):
+        if kind not in KINDS:
+            raise ConfigError(f"SimilarityTracker kind {kind!r}: expected one of {', '.join(KINDS)} (ORB: OrbFrontend)")
+        known = {f.name for f in fields(TrackerOptions)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ConfigError(f"SimilarityTracker: unknown option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        self.kind = kind
+        self.options = opt = TrackerOptions(**options)
+        if kind == "ncc":
+            from momentba_plugin.frontend.ncc import NccSimilarity
+            self.backend = NccSimilarity(opt.patch_radius)
+        else:
+            from momentba_plugin.frontend.learned import LearnedSimilarity
+            self.backend = LearnedSimilarity(opt.weights, opt.threads)
+        self.tau = float(self.backend.default_tau if opt.tau is None else opt.tau)
+        self.min_score = float(self.backend.default_min_score if opt.min_score is None else opt.min_score)
+        self.covariance = make_covariance(covariance, tau=self.tau, sigma_w=opt.sigma_w,
+                                          eig_min=opt.eig_min, eig_max=opt.eig_max)
+        self.detector_options = DetectorOptions(num_features=num_features, nms_radius=opt.nms_radius,
+                                                border=opt.border)
+        self._cache: OrderedDict = OrderedDict()
+
+    # --- per-image work -------------------------------------------------------------------------
+    def prepare(self, image, name: str = "image") -> PreparedImage:
+        """Grey conversion + pyramid/network features of `image` (cached; see the module docstring)."""
+        if isinstance(image, PreparedImage):
+            if image.kind != self.kind:
+                raise ConfigError(f"{name}: prepared by a {image.kind!r} tracker, this one is {self.kind!r}")
+            return image
+        key = id(image)
+        hit = self._cache.get(key)
+        if hit is not None and hit[0] is image:
+            self._cache.move_to_end(key)
+            return hit[1]
+        grey = to_grey_float32(image, name)
+        prepared = PreparedImage(grey, self.backend.prepare(grey, self.options.levels), self.kind)
+        self._cache[key] = (image, prepared)
+        while len(self._cache) > self.options.cache_size:
+            self._cache.popitem(last=False)
+        return prepared
+
+    # --- detection ------------------------------------------------------------------------------
+    def detect(self, image, mask=None) -> np.ndarray:
+        """Up to num_features keypoints (N, 2) float64 (u, v), spread over the image; (0, 2) on a blank image.
+        mask: optional (H, W) bool, True where keypoints are allowed."""
+        prep = self.prepare(image)
+        texture = shi_tomasi_score(prep.grey)
+        score, stride = self.backend.detection_score(prep.features, texture)
+        textured = texture[::stride, ::stride][: score.shape[0], : score.shape[1]] > self.options.min_texture
+        score = np.where(textured, score, 0.0).astype(np.float32)
+        return select_keypoints(score, prep.grey.shape, self.detector_options, mask=mask, stride=stride)
+
+    # --- tracking -------------------------------------------------------------------------------
+    def track(self, ref_image, cur_image, ref_kps, predicted=None) -> TrackResult:
+        """Track ref_kps (N, 2) px from ref_image into cur_image; predicted: optional (N, 2) search centres."""
+        opt = self.options
+        ref = self.prepare(ref_image, "ref_image")
+        cur = self.prepare(cur_image, "cur_image")
+        kps = _points("ref_kps", ref_kps)
+        centres = kps.copy() if predicted is None else _points("predicted", predicted, len(kps))
+        size = 2 * opt.search_radius + 1
+        if len(kps) == 0:
+            return TrackResult.empty(size)
+        levels = min(self.backend.num_levels(ref.features), self.backend.num_levels(cur.features))
+        for level in range(levels - 1, 0, -1):
+            centres = self._refine_centres(ref, cur, level, kps, centres)
+
+        resp, valid = self.backend.responses(ref.features, cur.features, 0, kps, centres, opt.search_radius)
+        cov = self.covariance.from_response(resp, valid)
+        origin = np.rint(centres).astype(np.int64)
+        matched = origin + cov.mu.double().numpy() - opt.search_radius
+        score = cov.peak.numpy().astype(np.float32)
+        flags = cov.flags.numpy().astype(np.int32)
+        fb_error = self._forward_backward(ref, cur, kps, matched)
+        H, W = cur.grey.shape
+        ok = ((flags & int(CovFlag.UNINFORMATIVE | CovFlag.BORDER_PEAK)) == 0) & (score >= self.min_score)
+        ok &= (matched[:, 0] >= 0) & (matched[:, 0] <= W - 1) & (matched[:, 1] >= 0) & (matched[:, 1] <= H - 1)
+        if opt.fb_threshold > 0:
+            ok &= fb_error <= opt.fb_threshold
+        score = np.nan_to_num(score, nan=-1.0, posinf=-1.0, neginf=-1.0)
+        response = torch.where(valid, resp, torch.zeros_like(resp)).numpy()
+        return TrackResult(matched, ok, cov.Sigma.double().numpy(), response, score, origin, flags, fb_error)
+
+    def _refine_centres(self, ref, cur, level, kps, centres):
+        """One coarse level: search around centres/2^l, return the new full-resolution centres."""
+        s = 2.0 ** level
+        R = self.options.coarse_radius
+        resp, valid = self.backend.responses(ref.features, cur.features, level, kps / s, centres / s, R)
+        mu, peak, _ = subpixel_peak(torch.where(valid, resp, torch.full_like(resp, -torch.inf)), valid)
+        found = (np.rint(centres / s) + mu.double().numpy() - R) * s
+        usable = valid.flatten(1).any(1).numpy() & np.isfinite(found).all(1)
+        return np.where(usable[:, None], found, centres)
+
+    def _forward_backward(self, ref, cur, kps, matched):
+        """Distance (N,) px between each keypoint and the reverse match of its forward match."""
+        R = self.options.fb_radius
+        if self.options.fb_threshold <= 0:
+            return np.full(len(kps), np.inf)
+        resp, valid = self.backend.responses(cur.features, ref.features, 0, matched, kps, R)
+        mu, _, _ = subpixel_peak(torch.where(valid, resp, torch.full_like(resp, -torch.inf)), valid)
+        back = np.rint(kps) + mu.double().numpy() - R
+        err = np.linalg.norm(back - kps, axis=1)
+        return np.where(np.isfinite(err) & valid.flatten(1).any(1).numpy(), err, np.inf)
+
+
+def _points(name, pts, n=None) -> np.ndarray:
+    arr = np.asarray(pts, dtype=np.float64)
+    if arr.size == 0 and n in (None, 0):
+        return np.zeros((0, 2))
+    if arr.ndim != 2 or arr.shape[1] != 2 or (n is not None and arr.shape[0] != n):
+        want = f"({n}, 2)" if n is not None else "(N, 2)"
+        raise ConfigError(f"{name}: expected shape {want} (u, v) px, got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ConfigError(f"{name}: contains NaN or infinite coordinates")
+    return arr
