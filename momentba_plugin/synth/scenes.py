@@ -136,15 +136,15 @@ def boxes(rng, seed):
     b = Builder(rng)
     b.room([0, 0, 0], [9, 9, 3.5], "concrete", "plaster", ["checker", "bricks", "blobs", "posters"])
     sides = ["planks", "checker", "blobs", "boards", "carpet", "bricks"]
-    # crates on a ring of slots between 0.3 m and 2.4 m from the walls; the centre stays free
-    for k, (x, y) in enumerate([(x, y) for x in np.arange(0.5, 8.6, 1.6) for y in np.arange(0.5, 8.6, 1.6)]):
-        if 2.6 < x < 6.4 and 2.6 < y < 6.4:
-            continue
-        if rng.random() < 0.35:
-            continue
-        w, d, h = rng.uniform(0.6, 1.2), rng.uniform(0.6, 1.2), rng.uniform(0.5, 1.8)
-        b.box([x, y, 0], [x + w, y + d, h], sides[int(rng.integers(len(sides)))],
-              sides[int(rng.integers(len(sides)))])
+    # crates in slots of a band 0.3..2.6 m (and 6.4..8.7 m) from the walls; the centre stays free
+    band, middle = (0.3, 1.5, 6.4, 7.6), (3.3, 4.6)
+    for x in band + middle:
+        for y in band + middle:
+            if (x in middle and y in middle) or rng.random() < 0.3:
+                continue
+            w, d, h = rng.uniform(0.6, 1.1), rng.uniform(0.6, 1.1), rng.uniform(0.5, 1.8)
+            b.box([x, y, 0], [x + w, y + d, h], sides[int(rng.integers(len(sides)))],
+                  sides[int(rng.integers(len(sides)))])
     space = CameraSpace(np.array([3.2, 3.2, 1.0]), np.array([5.8, 5.8, 1.8]), 0.0, 1.2, 0.15)
     return b.scene("boxes", [[3, 3, 3.1], [6, 6, 3.1]], [4.5, 4.5], 0.3, space, "handheld", seed)
 

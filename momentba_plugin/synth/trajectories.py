@@ -92,10 +92,10 @@ class Trajectory:
         axis = int(np.argmax(self.half[:2]))
         self._axis = np.eye(3)[axis]
         self._lateral = np.cross(UP_AXIS, self._axis)
-        self._length = 2 * self.half[axis]
+        self._length = 2 * (self.half[axis] - SHAKE_M)
         # drive the first CAR_COVERAGE of the axis, so the camera never ends facing the end wall
         self._speed = min(8.0, CAR_COVERAGE * self._length / max(self.duration, 1e-6))
-        self._start = self.centre - self._axis * self.half[axis]
+        self._start = self.centre - self._axis * (self.half[axis] - SHAKE_M)
         sway = min(0.15, float(self.half @ np.abs(self._lateral)) - SHAKE_M)
         self._sway = _Waves.random(rng, 3, 2, 0.05, 0.15, total=[sway, 0.015, 0.02])  # lateral m, pitch, yaw rad
         self._yaw = float(np.arctan2(self._axis[1], self._axis[0]))
