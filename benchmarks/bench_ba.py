@@ -114,7 +114,7 @@ def run_gtsam(pb, max_iters=100):
     return T, P, optimizer.iterations(), wall, f"graph.error {graph.error(result):.1f}"
 
 
-def run_scipy(pb, max_nfev=50):
+def run_scipy(pb, max_nfev=100):
     """scipy.optimize.least_squares (trf, sparse Jacobian by finite differences, loss='huber' on the
     whitened residuals with f_scale = sqrt(5.991): scipy's cost then equals ours)."""
     from scipy.optimize import least_squares
@@ -192,9 +192,11 @@ def run_colmap(pb, max_iters=50):
     opts.refine_focal_length = False
     opts.refine_principal_point = False
     opts.refine_extra_params = False
-    opts.solver_options.max_num_iterations = max_iters
-    opts.loss_function_type = pycolmap.LossFunctionType.HUBER
-    opts.loss_function_scale = float(np.sqrt(HUBER))
+    ceres = opts.ceres if hasattr(opts, "ceres") else opts   # pycolmap >= 3.12 nests the Ceres options
+    ceres.solver_options.max_num_iterations = max_iters
+    ceres.solver_options.num_threads = 1
+    ceres.loss_function_type = pycolmap.LossFunctionType.HUBER
+    ceres.loss_function_scale = float(np.sqrt(HUBER))
     config = pycolmap.BundleAdjustmentConfig()
     for c in range(len(pb.T_init)):
         config.add_image(c + 1)
@@ -207,7 +209,11 @@ def run_colmap(pb, max_iters=50):
     T = np.stack([rec.image(c + 1).cam_from_world().matrix() for c in range(len(pb.T_init))])
     T = np.concatenate([T, np.tile([[[0, 0, 0, 1.0]]], (len(T), 1, 1))], 1)
     P = np.stack([rec.point3D(p3d[j]).xyz for j in range(len(pb.points_init))])
-    return T, P, summary.num_successful_steps + summary.num_unsuccessful_steps, wall, "isotropic weights"
+    ceres_summary = getattr(summary, "ceres_summary", summary)
+    iters = getattr(ceres_summary, "num_successful_steps", None)
+    if iters is not None:
+        iters += ceres_summary.num_unsuccessful_steps
+    return T, P, iters, wall, "isotropic weights (unit information)"
 
 
 SOLVERS = {"ours": run_ours, "g2o": run_g2o, "gtsam": run_gtsam, "colmap": run_colmap, "scipy": run_scipy}

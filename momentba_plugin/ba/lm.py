@@ -52,7 +52,9 @@ class BAResult:
 class LMSettings:
     """Stopping and damping settings. ``ftol``: stop when the relative cost decrease of an accepted
     step is below it; ``xtol``: stop when |d| <= xtol (|x| + xtol); ``lambda_init``: initial
-    lam, relative to diag(H); ``max_tries``: damping increases per iteration."""
+    lam, relative to diag(H); ``max_tries``: damping increases per iteration; ``robust_hessian``: "exact" or "irls" (see
+    `_State.linearize`), used once an accepted step decreased the cost by less than ``exact_switch``
+    (relative); before that IRLS."""
 
     max_iters: int = 50
     ftol: float = 1e-10
@@ -60,6 +62,8 @@ class LMSettings:
     gtol: float = 1e-10
     lambda_init: float = 1e-5
     max_tries: int = 10
+    robust_hessian: str = "exact"
+    exact_switch: float = 1e-2
 
 
 class _State:
@@ -91,15 +95,32 @@ class _State:
         s = (e * e).sum(0)
         return float(jac.huber_rho(s, self.prob.huber_k).sum()), s, Xc[2].min(initial=np.inf)
 
-    def linearize(self, T, X, weighted: bool = True):
-        """Normal equations of the IRLS-weighted Gauss-Newton model at (T, X)."""
+    def linearize(self, T, X, robust_hessian: str = "irls"):
+        """Normal equations of the Gauss-Newton model of the Huber cost at (T, X).
+
+        ``robust_hessian="irls"``: Hessian w J^T J (g2o's and Ceres' choice for Huber). ``"exact"``:
+        for observations in Huber's linear region the curvature of k|e| along e is zero, so their
+        rows are projected onto the direction orthogonal to e, ``w J^T (I - n n^T) J`` (n = e/|e|):
+        the exact Hessian of rho(e(x)) up to the residuals' own curvature. The gradient is the same.
+        """
         Xc = jac.camera_points(T, X, self.cam, self.pt)
         e = jac.whitened_residuals(Xc, self.uv_t, self.U_t, self.prob.K)
         Jc, Jp = jac.whitened_jacobians(Xc, T[self.cam, :3, :3].transpose(1, 2, 0), self.U_t, self.prob.K)
-        if weighted and np.isfinite(self.prob.huber_k):
-            sw = np.sqrt(jac.huber_weights((e * e).sum(0), self.prob.huber_k))
-            e, Jc, Jp = e * sw, Jc * sw, Jp * sw
-        return assemble_gauss_newton(self.structure, Jc, Jp, e)
+        if not np.isfinite(self.prob.huber_k):
+            return assemble_gauss_newton(self.structure, Jc, Jp, e)
+        s = (e * e).sum(0)
+        sw = np.sqrt(jac.huber_weights(s, self.prob.huber_k))
+        e, Jc, Jp = e * sw, Jc * sw, Jp * sw
+        outside = s > self.prob.huber_k ** 2
+        if robust_hessian != "exact" or not outside.any():
+            return assemble_gauss_newton(self.structure, Jc, Jp, e)
+        n = np.where(outside, e / np.sqrt(np.maximum((e * e).sum(0), 1e-300)), 0.0)   # (2, O), 0 inside
+
+        def project(J):
+            nJ = n[0] * J[0] + n[1] * J[1]
+            return J - n[:, None, :] * nJ[None]
+
+        return assemble_gauss_newton(self.structure, Jc, Jp, e, project(Jc), project(Jp))
 
     def apply(self, T, X, dc, dp):
         T_new, X_new = T.copy(), X.copy()
@@ -116,10 +137,13 @@ def _levenberg_marquardt(state: _State, T, X, cfg: LMSettings, history: list):
     history.append(cost)
     if state.free_cams.size == 0 and state.free_pts.size == 0:
         return T, X, 0, True, "nothing to optimise (all poses and points fixed or unobserved)"
-    lam, nu = None, 2.0
+    lam, nu, rel_last = None, 2.0, np.inf
     x_norm = np.sqrt((X[state.free_pts] ** 2).sum() + (T[state.free_cams, :3, 3] ** 2).sum())
     for it in range(1, cfg.max_iters + 1):
-        ne = state.linearize(T, X)
+        # far from the minimum (large relative decreases) IRLS is the robust model; near it the exact
+        # Huber Hessian removes IRLS' linear convergence
+        near = rel_last < cfg.exact_switch
+        ne = state.linearize(T, X, cfg.robust_hessian if near else "irls")
         g = np.concatenate([ne.gc.ravel(), ne.gp.ravel()])
         if np.abs(g).max(initial=0.0) <= cfg.gtol * max(cost, 1e-300):
             return T, X, it - 1, True, "gradient below tolerance"
@@ -144,7 +168,7 @@ def _levenberg_marquardt(state: _State, T, X, cfg: LMSettings, history: list):
                 rho = (cost - new_cost) / predicted
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                 nu = 2.0
-                rel = (cost - new_cost) / max(cost, 1e-300)
+                rel = rel_last = (cost - new_cost) / max(cost, 1e-300)
                 T, X, cost = T_new, X_new, new_cost
                 history.append(cost)
                 x_norm = np.sqrt((X[state.free_pts] ** 2).sum() + (T[state.free_cams, :3, 3] ** 2).sum())
@@ -187,7 +211,7 @@ def pose_covariances(state: _State, T, X) -> np.ndarray:
 
 def solve_ba(T_cw, points, cam_idx, pt_idx, uv, info, K, *, fixed=(0,), fixed_points=None, huber=5.991,
              max_iters=50, reject_outliers=False, compute_covariance=False, invalid_info="raise",
-             ftol=1e-10, xtol=1e-12, lambda_init=1e-5) -> BAResult:
+             ftol=1e-10, xtol=1e-12, lambda_init=1e-5, robust_hessian="exact") -> BAResult:
     """Bundle adjustment of poses ``T_cw`` (M, 4, 4) and world points (P, 3), float64.
 
     Observations: ``cam_idx``/``pt_idx`` (O,), undistorted pixels ``uv`` (O, 2), information
@@ -201,7 +225,10 @@ def solve_ba(T_cw, points, cam_idx, pt_idx, uv, info, K, *, fixed=(0,), fixed_po
     t0 = time.perf_counter()
     prob = build_problem(T_cw, points, cam_idx, pt_idx, uv, info, K, fixed=fixed, fixed_points=fixed_points,
                          huber=huber, invalid_info=invalid_info)
-    cfg = LMSettings(max_iters=int(max_iters), ftol=ftol, xtol=xtol, lambda_init=lambda_init)
+    if robust_hessian not in ("exact", "irls"):
+        raise SolverError(f"robust_hessian: expected 'exact' or 'irls', got {robust_hessian!r}")
+    cfg = LMSettings(max_iters=int(max_iters), ftol=ftol, xtol=xtol, lambda_init=lambda_init,
+                     robust_hessian=robust_hessian)
     notes = []
     if prob.behind.any():
         notes.append(f"{int(prob.behind.sum())} observations behind the camera rejected")

@@ -38,18 +38,18 @@ class Segments:
             self.starts = np.zeros(0, dtype=np.int64)
             self.present = np.zeros(0, dtype=np.int64)
 
-    def gram(self, J: np.ndarray, e: np.ndarray):
-        """Per group ``sum_o J[:, :, o]^T J[:, :, o]`` and ``J^T e`` by one BLAS product per group
-        (a loop over groups, i.e. cameras, never over observations). J (2, d, O), e (2, O)."""
-        d = J.shape[1]
+    def gram(self, Jh: np.ndarray, Jg: np.ndarray, e: np.ndarray):
+        """Per group ``sum_o Jh^T Jh`` and ``Jg^T e`` by one BLAS product per group (a loop over
+        groups, i.e. cameras, never over observations). Jh, Jg (2, d, O), e (2, O)."""
+        d = Jh.shape[1]
         H, g = np.zeros((self.n, d, d)), np.zeros((self.n, d))
-        Js = J if self.identity else J[:, :, self.take]
-        es = e if self.identity else e[:, self.take]
-        ends = np.r_[self.starts[1:], Js.shape[2]]
+        take = slice(None) if self.identity else self.take
+        Hs, Gs, es = Jh[:, :, take], (Jh if Jg is Jh else Jg)[:, :, take], e[:, take]
+        ends = np.r_[self.starts[1:], Hs.shape[2]]
         for gid, a, b in zip(self.present, self.starts, ends):
-            A0, A1 = Js[0, :, a:b], Js[1, :, a:b]
+            A0, A1 = Hs[0, :, a:b], Hs[1, :, a:b]
             H[gid] = A0 @ A0.T + A1 @ A1.T
-            g[gid] = A0 @ es[0, a:b] + A1 @ es[1, a:b]
+            g[gid] = Gs[0, :, a:b] @ es[0, a:b] + Gs[1, :, a:b] @ es[1, a:b]
         return H, g
 
     def sum(self, values: np.ndarray) -> np.ndarray:
@@ -121,13 +121,16 @@ def observation_blocks(Jc: np.ndarray, Jp: np.ndarray, e: np.ndarray):
             Jc[0] * e[0] + Jc[1] * e[1], Jp[0] * e[0] + Jp[1] * e[1])
 
 
-def assemble_gauss_newton(structure: Structure, Jc: np.ndarray, Jp: np.ndarray, e: np.ndarray) -> NormalEquations:
-    """Normal equations J^T J, J^T e from whitened (and IRLS-weighted) Jacobians, observation axis last."""
+def assemble_gauss_newton(structure: Structure, Jc: np.ndarray, Jp: np.ndarray, e: np.ndarray,
+                          Jc_h: np.ndarray | None = None, Jp_h: np.ndarray | None = None) -> NormalEquations:
+    """Normal equations from whitened, weighted Jacobians (observation axis last): gradient J^T e,
+    Hessian Jh^T Jh with ``Jh`` = (Jc_h, Jp_h) when given (robust-kernel corrected rows), else J."""
     s = structure
-    Hcc, gc = s.cam_seg.gram(Jc, e)
-    Jpx, Jcx = Jp[..., s.cross], Jc[..., s.cross]
-    return NormalEquations(s, Hcc, gc, s.pt_seg.sum(_outer_sum(Jp, Jp)), s.pt_seg.sum(Jp[0] * e[0] + Jp[1] * e[1]),
-                           _outer_sum(Jcx, Jpx))
+    Jc_h = Jc if Jc_h is None else Jc_h
+    Jp_h = Jp if Jp_h is None else Jp_h
+    Hcc, gc = s.cam_seg.gram(Jc_h, Jc, e)
+    return NormalEquations(s, Hcc, gc, s.pt_seg.sum(_outer_sum(Jp_h, Jp_h)), s.pt_seg.sum(Jp[0] * e[0] + Jp[1] * e[1]),
+                           _outer_sum(Jc_h[..., s.cross], Jp_h[..., s.cross]))
 
 
 def assemble(structure: Structure, Hcc_o, Hcp_o, Hpp_o, gc_o, gp_o) -> NormalEquations:
