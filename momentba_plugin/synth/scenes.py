@@ -63,13 +63,14 @@ class Builder:
         self.surfaces.append(Surface(p0, eu, ev, (float(width), float(height)), texture, texel,
                                      tuple(float(o) for o in offset), float(albedo)))
 
-    def room(self, lo, hi, floor, ceiling, walls, *, overlap=0.02, wall_offsets=None):
+    def room(self, lo, hi, floor, ceiling, walls, *, overlap=0.02, wall_offsets=None, ceiling_albedo=1.0):
         """Inward-facing box lo..hi: floor, ceiling, walls (-x, +x, -y, +y) textures. Floor and
         ceiling overlap the walls and walls overlap each other, so corners have no cracks."""
         lo, hi = np.asarray(lo, float), np.asarray(hi, float)
         c, d = (lo + hi) / 2, hi - lo
         self.face([c[0], c[1], lo[2]], UP, [0, 1, 0], d[0] + 2 * overlap, d[1] + 2 * overlap, floor)
-        self.face([c[0], c[1], hi[2]], -UP, [0, 1, 0], d[0] + 2 * overlap, d[1] + 2 * overlap, ceiling)
+        self.face([c[0], c[1], hi[2]], -UP, [0, 1, 0], d[0] + 2 * overlap, d[1] + 2 * overlap, ceiling,
+                  albedo=ceiling_albedo)
         specs = [([lo[0], c[1], c[2]], [1, 0, 0], d[1]), ([hi[0], c[1], c[2]], [-1, 0, 0], d[1]),
                  ([c[0], lo[1], c[2]], [0, 1, 0], d[0]), ([c[0], hi[1], c[2]], [0, -1, 0], d[0])]
         for (centre, normal, width), tex in zip(specs, walls):
@@ -182,13 +183,14 @@ def warehouse(rng, seed):
     """Warehouse hall (32 x 16 x 8 m): jointed concrete floor, brick walls, two long racks of
     goods along a main aisle a forklift-like camera drives down."""
     b = Builder(rng)
-    b.room([0, 0, 0], [32, 16, 8], "concrete", "plaster", ["bricks", "bricks", "bricks", "bricks"])
+    b.room([0, 0, 0], [32, 16, 8], "concrete", "plaster", ["bricks", "bricks", "bricks", "bricks"],
+           ceiling_albedo=0.6)
     for y0 in (2.0, 12.0):
         for x0 in (3.0, 11.0, 19.0):
             b.box([x0, y0, 0], [x0 + 7.0, y0 + 1.6, 3.5], "blobs", "planks")
     space = CameraSpace(np.array([2.0, 5.5, 1.6]), np.array([30.0, 10.5, 2.4]), 0.0, 0.8, 0.0)
-    lights = [[x, y, 6.0] for x in (6, 16, 26) for y in (5, 11)]
-    return b.scene("warehouse", lights, [20.0] * len(lights), 0.3, space, "car", seed)
+    lights = [[x, y, 5.0] for x in (6, 16, 26) for y in (5, 11)]
+    return b.scene("warehouse", lights, [14.0] * len(lights), 0.3, space, "car", seed)
 
 
 def street(rng, seed):
@@ -205,7 +207,8 @@ def street(rng, seed):
         b.wall_segments(sgn * half, -sgn, 0, L, 0.0, 4.02, ["posters", "blobs", "bricks", "posters"])
     for x, normal in ((0.0, 1), (L, -1)):
         b.face([x, 0, top / 2], [normal, 0, 0], UP, 2 * half + 0.04, top, "facade")
-    b.face([L / 2, 0, top], -UP, [0, 1, 0], L + 0.04, 2 * half + 0.04, "sky")
+    # the sky is not lit by the sun behind it: its albedo factor stands in for its own glow
+    b.face([L / 2, 0, top], -UP, [0, 1, 0], L + 0.04, 2 * half + 0.04, "sky", albedo=2.4)
     space = CameraSpace(np.array([3.0, -2.5, 1.4]), np.array([L - 3.0, 2.5, 1.7]), 0.0, 0.3, 0.0)
     return b.scene("street", [[20.0, -250.0, 300.0]], [1.1e5], 0.35, space, "car", seed)
 

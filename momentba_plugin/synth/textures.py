@@ -49,11 +49,11 @@ def _wrap_blur(img: np.ndarray, sigma: float) -> np.ndarray:
 def periodic_noise(rng: np.random.Generator, scale: float, aspect: float = 1.0) -> np.ndarray:
     """Zero-mean, unit-std periodic Gaussian noise with correlation length `scale` texels
     (along columns; `scale * aspect` along rows), (SIZE, SIZE) float32."""
-    white = rng.standard_normal((SIZE, SIZE)).astype(np.float32)
-    f = np.fft.fftfreq(SIZE)
-    fy, fx = np.meshgrid(f, f, indexing="ij")
-    transfer = np.exp(-2 * (np.pi * scale) ** 2 * (fx ** 2 + (fy * aspect) ** 2))
-    field = np.fft.ifft2(np.fft.fft2(white) * transfer).real.astype(np.float32)
+    white = rng.standard_normal((SIZE, SIZE), dtype=np.float32)
+    # separable Gaussian transfer function on the real-FFT grid (rows: full, columns: half)
+    f_rows, f_cols = np.fft.fftfreq(SIZE), np.fft.rfftfreq(SIZE)
+    transfer = np.outer(np.exp(-2 * (np.pi * scale * aspect * f_rows) ** 2), np.exp(-2 * (np.pi * scale * f_cols) ** 2))
+    field = np.fft.irfft2(np.fft.rfft2(white) * transfer.astype(np.float32), s=(SIZE, SIZE)).astype(np.float32)
     return field / max(float(field.std()), 1e-12)
 
 

@@ -7,7 +7,7 @@ world z-up frame (yaw 0 looks along +x), also sums of sinusoids. Being continuou
 trajectory gives exact sub-frame poses for motion blur.
 
 Motions:
-- handheld: walking speed (~0.4 m/s), slow look-around sweeps, a little hand shake.
+- handheld: slow walking (~0.3 m/s), slow look-around sweeps, a little hand shake.
 - aggressive: 2.5x faster translation and fast, large rotations (up to ~3 rad/s; pitch
   +-30 deg, roll +-20 deg), in the spirit of TartanAir 'Hard'.
 - car: constant forward speed along the box's longest horizontal axis (at most 8 m/s, slower
@@ -75,8 +75,9 @@ class Trajectory:
         lo, hi = np.asarray(space.lo, float), np.asarray(space.hi, float)
         self.centre, self.half = (lo + hi) / 2, (hi - lo) / 2
         fast = 2.5 if motion == "aggressive" else 1.0
-        # translation: max speed along an axis ~ sum 2 pi f a; choose f so walking is ~0.4 m/s
-        speeds = np.array([0.4, 0.4, 0.08]) * fast
+        # translation: speed along an axis is at most sum 2 pi f a; the random phases make the
+        # typical speed about a third of that, ~0.3 m/s (slow walking) for handheld
+        speeds = np.array([0.8, 0.8, 0.15]) * fast
         f_base = speeds / (2 * np.pi * np.maximum(self.half, 1e-3))
         self._pos = _Waves.random(rng, 3, 3, 0.0, 1.0)
         self._pos.frequency = f_base[:, None] * rng.uniform(0.5, 1.2, (3, 3))
