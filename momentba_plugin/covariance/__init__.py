@@ -9,7 +9,9 @@ from momentba_plugin.covariance.model import (
     KINDS,
     CovarianceModel,
     CovarianceResult,
+    Peaks,
     covariance_from_response,
+    locate_peaks,
     make_covariance,
 )
 from momentba_plugin.covariance.moments import MomentResult, moment_covariance
@@ -19,7 +21,7 @@ from momentba_plugin.covariance.statistics import covariance_statistics, entropy
 from momentba_plugin.covariance.structure import structure_covariance
 
 __all__ = [
-    "KINDS", "CovFlag", "CovarianceModel", "CovarianceResult", "MomentResult", "clamp_eigenvalues",
+    "KINDS", "CovFlag", "CovarianceModel", "CovarianceResult", "MomentResult", "Peaks", "locate_peaks", "clamp_eigenvalues",
     "covariance_from_response", "covariance_statistics", "describe_flags", "entropy", "make_covariance",
     "moment_covariance", "structure_covariance", "subpixel_peak",
 ]

@@ -39,6 +39,25 @@ class CovarianceResult:
     moment_Sigma: torch.Tensor | None = None  #: (N, 2, 2) the anisotropic moment covariance (any kind)
 
 
+@dataclass
+class Peaks:
+    """Located peaks of N response maps: what does not depend on tau, sigma_w or the kind."""
+
+    C: torch.Tensor  #: (N, H, W) response with masked cells at -inf
+    valid: torch.Tensor | None  #: (N, H, W) bool or None
+    mu: torch.Tensor  #: (N, 2) sub-pixel peak, map cells
+    peak: torch.Tensor  #: (N,) max value
+    flags: torch.Tensor  #: (N,) int32 (BORDER_PEAK)
+
+
+def locate_peaks(response, valid=None) -> Peaks:
+    """Check the maps, mask them, find the integer argmax and its sub-pixel refinement."""
+    response, valid = checks.response_maps(response, valid)
+    C = masked_response(response, valid)
+    mu, peak, border = subpixel_peak(C, valid)
+    return Peaks(C, valid, mu, peak, border)
+
+
 @dataclass(frozen=True)
 class CovarianceModel:
     """Settings of the covariance step; build with `make_covariance`."""
@@ -47,7 +66,7 @@ class CovarianceModel:
     tau: float = 0.02  #: softmax temperature, response units (NCC default; calibrate it)
     sigma_w: float = 15.0  #: window std, full-resolution px
     eig_min: float = 0.01  #: px^2
-    eig_max: float = 100.0  #: px^2
+    eig_max: float = 400.0  #: px^2 (the search radius squared: "anywhere in the window")
     cell_size: float = 1.0  #: full-resolution px per response-map cell
     structure_window: int = 2  #: box radius (cells) of the structure tensor
     structure_scale: float = 1e-3  #: response-noise variance of the structure kind (uncalibrated default)
@@ -63,14 +82,16 @@ class CovarianceModel:
 
     def from_response(self, response, valid=None, *, return_entropy: bool = False) -> CovarianceResult:
         """Sub-pixel match and covariance of N response maps (N, H, W); valid: optional bool mask."""
-        response, valid = checks.response_maps(response, valid)
-        C = masked_response(response, valid)
-        mu, peak, border = subpixel_peak(C, valid)
+        return self.covariance_at(locate_peaks(response, valid), return_entropy=return_entropy)
+
+    def covariance_at(self, peaks: "Peaks", *, return_entropy: bool = False) -> CovarianceResult:
+        """The covariance step on already located peaks (the part that depends on tau, sigma_w, kind)."""
+        C, valid, mu = peaks.C, peaks.valid, peaks.mu
         mom = window_moments(
-            C, mu, peak, valid, tau=self.tau, sigma_w=self.sigma_w, eig_bounds=(self.eig_min, self.eig_max),
+            C, mu, peaks.peak, valid, tau=self.tau, sigma_w=self.sigma_w, eig_bounds=(self.eig_min, self.eig_max),
             cell_size=self.cell_size, want_entropy=return_entropy,
         )
-        flags = mom.flags | border
+        flags = mom.flags | peaks.flags
         uninformative = (flags & int(CovFlag.UNINFORMATIVE)) != 0
         eye = torch.eye(2, dtype=C.dtype, device=C.device).expand(C.shape[0], 2, 2)
         if self.kind == "anisotropic":
@@ -88,7 +109,8 @@ class CovarianceModel:
             ) if C.shape[0] else C.new_zeros(0, 2, 2)
             Sigma = Sigma * (self.cell_size**2) if self.cell_size != 1.0 else Sigma
         Sigma = torch.where(uninformative[:, None, None], self.eig_max * eye, Sigma)
-        return CovarianceResult(mu=mu, Sigma=Sigma, flags=flags, peak=peak, entropy=mom.entropy, moment_Sigma=mom.Sigma)
+        return CovarianceResult(mu=mu, Sigma=Sigma, flags=flags, peak=peaks.peak, entropy=mom.entropy,
+                                moment_Sigma=mom.Sigma)
 
     def options(self) -> dict:
         """The settings as a plain dict (for YAML / run.json)."""
