@@ -115,7 +115,7 @@ def _patch_scores(seq, k, rng, warped, n=600):
     if warped:
         ok &= vis.all(1)
     img_a, img_b = a.image.astype(np.float32), b.image.astype(np.float32)
-    scores, flat_ok = [], []
+    scores, flat_ok, residual = [], [], []
     for (u, v), q in zip(uv[ok].astype(int), uv_b[ok]):
         pa = img_a[v - 4:v + 5, u - 4:u + 5]
         if warped:
@@ -127,7 +127,11 @@ def _patch_scores(seq, k, rng, warped, n=600):
             flat_ok.append(abs(pa.mean() - pb.mean()) < 6.0)
         else:
             scores.append(_ncc(pa, pb))
-    return np.array(scores), np.array(flat_ok, bool), ok.mean()
+            residual.append(np.abs(pa - pb).mean())
+    return np.array(scores), np.array(flat_ok, bool), ok.mean(), np.array(residual)
+
+
+RESIDUAL_LIMIT = {"handheld": 1.2, "aggressive": 1.5, "car": 1.4}  # grey levels
 
 
 @pytest.mark.parametrize("name,motion", [("room", "handheld"), ("hospital", "handheld"), ("corridor", "handheld"),
@@ -142,11 +146,15 @@ def test_true_correspondences_land_on_the_same_texture(name, motion):
     results = [_patch_scores(seq, k, rng, warped) for k in (0, 10)]
     scores = np.concatenate([r[0] for r in results])
     flat_ok = np.concatenate([r[1] for r in results])
+    residual = np.concatenate([r[3] for r in results])
     assert min(r[2] for r in results) > 0.4  # enough pixels stay visible
     assert len(scores) > 200
     assert np.median(scores) > 0.9 and (scores > 0.9).mean() > 0.8, (np.median(scores), (scores > 0.9).mean())
     if len(flat_ok):
         assert flat_ok.mean() > 0.95
+    # sub-pixel agreement: with no noise, textured patches differ by a few grey levels at most
+    # (a 0.5 degree or 2 cm error in the pose of frame k+1 exceeds these limits)
+    assert np.median(residual) < RESIDUAL_LIMIT[motion], np.median(residual)
 
 
 def _single_texture_scene(texture, floor):
