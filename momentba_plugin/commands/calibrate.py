@@ -67,7 +67,7 @@ def nees_summary(e, Sigma) -> dict:
             "fraction_in_95": float((q <= CHI2_2_95).mean()), "n": int(len(q))}
 
 
-def fit_tau(matches, make_model, target: float = 2.0, grid_points: int = 16, iterations: int = 30):
+def fit_tau(matches, make_model, target: float = 2.0, grid_points: int = 16, iterations: int = 14):
     """tau with mean NEES = target, by a log-spaced grid then bisection in log tau.
 
     make_model(tau) -> CovarianceModel. Returns (tau, summary dict at tau, bracketed: bool). When

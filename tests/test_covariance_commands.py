@@ -1,0 +1,99 @@
+"""`momentba covstats` and `momentba calibrate` on rendered synthetic scenes (ground truth from the renderer)."""
+import contextlib
+import io
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from momentba_plugin.cli import main
+from momentba_plugin.commands.calibrate import fit_tau, match_errors
+from momentba_plugin.commands.covstats import collect_matches
+from momentba_plugin.covariance import make_covariance
+from momentba_plugin.io import load_sequence
+
+
+@pytest.fixture(scope="module")
+def room_stats(tmp_path_factory):
+    out = tmp_path_factory.mktemp("covstats")
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(["covstats", "synthetic:room:3", "--max-frames", "3", "--json", "--out", str(out), "--quiet"])
+    assert rc == 0
+    return json.loads(buf.getvalue()), out
+
+
+def test_covstats_json_layout_and_histograms(room_stats):
+    table, out = room_stats
+    assert set(table) == {"corner", "edge", "repetitive", "flat"}
+    for row in table.values():
+        assert set(row) == {"trace", "anisotropy", "entropy", "count"}
+        if row["count"]:
+            assert row["trace"]["q1"] <= row["trace"]["median"] <= row["trace"]["q3"]
+    assert (out / "covstats_histograms.png").stat().st_size > 10_000
+    assert json.loads((out / "covstats.json").read_text())["classes"] == table
+
+
+def test_covstats_trace_orders_corner_edge_repetitive(room_stats):
+    table, _ = room_stats
+    assert min(table[c]["count"] for c in ("corner", "edge", "repetitive")) >= 30
+    med = {c: table[c]["trace"]["median"] for c in table}
+    assert med["corner"] < med["edge"] < med["repetitive"]
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "measured: in the synthetic room the 'repetitive' ceiling grid and floor tiles have periods of 40-80 px, "
+    "wider than the +-20 px search window, so locally they are lines and their covariances are the most "
+    "elongated (median anisotropy ~2500 vs ~500 for the 'edge' boards, tau 0.02). See the report."))
+def test_covstats_edge_has_the_highest_median_anisotropy(room_stats):
+    table, _ = room_stats
+    an = {c: table[c]["anisotropy"]["median"] for c in ("corner", "edge", "repetitive")}
+    assert an["edge"] == max(an.values())
+
+
+@pytest.fixture(scope="module")
+def room_matches():
+    m = collect_matches(load_sequence("synthetic:room:3:5"), max_frames=3, features=300, need_groundtruth=True)
+    return m.select(m.inside_window(20))
+
+
+def test_fitted_tau_gives_mean_nees_two(room_matches):
+    def model(t):
+        return make_covariance(tau=t)
+
+    tau, summary, bracketed = fit_tau(room_matches, model)
+    assert bracketed and 1e-3 < tau < 3.0
+    e, S, _ = match_errors(room_matches, model(tau))
+    q = np.einsum("ni,nij,nj->n", e, np.linalg.inv(S), e)  # independent of calibrate.nees
+    assert q.mean() == pytest.approx(2.0, rel=1e-3)
+    assert summary["n"] == len(q) > 300
+    # NEES falls as tau grows (a broader softmax, a larger Sigma)
+    e2, S2, _ = match_errors(room_matches, model(2 * tau))
+    assert np.einsum("ni,nij,nj->n", e2, np.linalg.inv(S2), e2).mean() < 2.0
+
+
+@pytest.mark.slow  # four tau fits (sigma_w sensitivity); fit_tau itself is tested above
+def test_calibrate_cli_writes_yaml(tmp_path, capsys):
+    out = tmp_path / "tau.yaml"
+    assert main(["calibrate", "synthetic:room:2:3", "--max-frames", "2", "--features", "200", "--out", str(out), "--quiet"]) == 0
+    cal = yaml.safe_load(out.read_text())
+    for key in ("tau", "sigma_w", "eig_min", "eig_max", "tracker", "nees_mean", "fraction_in_95", "n"):
+        assert key in cal
+    assert cal["nees_mean"] == pytest.approx(2.0, rel=1e-3) and cal["tracker"] == "ncc"
+    assert "tau =" in capsys.readouterr().out
+
+
+def test_calibrate_rejects_sequences_without_ground_truth(tmp_path, capsys):
+    import cv2
+
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), rng.integers(0, 255, (64, 80), dtype=np.uint8))
+    (folder / "camera.yaml").write_text("fx: 50\nfy: 50\ncx: 40\ncy: 32\nwidth: 80\nheight: 64\n")
+    rc = main(["calibrate", str(folder), "--out", str(tmp_path / "t.yaml"), "--quiet"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "lack depth or a ground-truth pose" in err and "calibrat" in err
