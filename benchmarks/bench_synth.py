@@ -4,7 +4,9 @@ Prints, per scene and setting, wall-clock frames/s and CPU-time frames/s (CPU se
 process; on a shared machine wall time also counts other processes' load). Texture generation
 is done before timing (it happens once per scene and seed).
 
-    .venv/bin/python benchmarks/bench_synth.py [--frames 30] [--scenes room hospital] [--blur 4]
+    .venv/bin/python benchmarks/bench_synth.py [--frames 30] [--scenes room hospital] [--blur 4] [--threads 1]
+
+With --threads 1 everything runs on one core, so CPU fps is what one idle core delivers.
 """
 from __future__ import annotations
 
@@ -32,10 +34,15 @@ def main(argv=None) -> int:
     p.add_argument("--blur", type=int, default=4, help="sub-frame samples of the blurred setting")
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
+    p.add_argument("--threads", type=int, default=0, help="cv2 threads (0: OpenCV's default)")
     args = p.parse_args(argv)
+    if args.threads:
+        import cv2
+
+        cv2.setNumThreads(args.threads)
     settings = [("grey", 0, False), (f"grey blur={args.blur}", args.blur, False), ("rgb", 0, True)]
     print(f"{args.width}x{args.height}, {args.frames} frames per cell, {os.cpu_count()} cores, "
-          f"load average {os.getloadavg()[0]:.1f}")
+          f"cv2 threads {args.threads or 'default'}, load average {os.getloadavg()[0]:.1f}")
     print(f"{'scene':<10} " + " ".join(f"{name:>24}" for name, _, _ in settings))
     print(f"{'':<10} " + " ".join(f"{'wall fps / cpu fps':>24}" for _ in settings))
     for scene in args.scenes:
