@@ -234,7 +234,7 @@ def test_pose_optimization_recovers_pose_and_flags_outliers():
     assert ok and n_valid == len(X) - len(flagged)
     assert set(out) <= flagged and len(flagged) <= len(out) + 0.1 * len(X)  # plus chi2(2) noise tails
     e0, e1 = pose_errors(T0[None], T_gt[None])[0], pose_errors(f.Tcw()[None], T_gt[None])[0]
-    assert e1 < 0.05 * e0
+    assert e1 < 0.15 * e0  # to the noise level (mm at 5 m)
     ref = solve_pose(T0, X, f.kpsu.astype(np.float64), f.kps_info, (FX, FY, CX, CY))
     assert pose_errors(f.Tcw()[None], ref.T_cw[None])[0] < 2e-3  # like our own pose solver (metres)
     assert len(set(np.flatnonzero(~ref.inliers)) ^ flagged) <= 1
