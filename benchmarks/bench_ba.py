@@ -192,6 +192,7 @@ def run_colmap(pb, max_iters=50):
     opts.refine_focal_length = False
     opts.refine_principal_point = False
     opts.refine_extra_params = False
+    opts.print_summary = False
     ceres = opts.ceres if hasattr(opts, "ceres") else opts   # pycolmap >= 3.12 nests the Ceres options
     ceres.solver_options.max_num_iterations = max_iters
     ceres.solver_options.num_threads = 1

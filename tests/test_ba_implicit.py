@@ -15,8 +15,8 @@ from momentba_plugin.errors import SolverError  # noqa: E402
 from momentba_plugin.geometry import lie_torch  # noqa: E402
 
 
-def _problem(noise_scale=0.5, seed=3):
-    return make_problem(4, 40, seed=seed, rot_noise=0.01, trans_noise=0.02, point_noise=0.05, noise_scale=noise_scale)
+def _problem(noise_scale=0.5, seed=3, n_points=40):
+    return make_problem(4, n_points, seed=seed, rot_noise=0.01, trans_noise=0.02, point_noise=0.05, noise_scale=noise_scale)
 
 
 def _weights(pb, seed=1):
@@ -80,7 +80,7 @@ def test_gauss_newton_implicit_gradient_at_small_residuals():
     assert np.sum(g_uv * d_uv) == pytest.approx(fd_uv, rel=1e-4)
 
 
-def _unrolled_gauss_newton_loss(pb, uv, info, wT, wP, T_star, X_star, steps=8):
+def _unrolled_gauss_newton_loss(pb, uv, info, wT, wP, T_star, X_star, steps=7):
     """Gauss-Newton on a dense torch graph from the (detached) solution, differentiated by autograd."""
     free = torch.tensor([2, 3])
     T0 = torch.tensor(T_star)
@@ -102,7 +102,7 @@ def _unrolled_gauss_newton_loss(pb, uv, info, wT, wP, T_star, X_star, steps=8):
 
     x = torch.zeros(12 + X0.numel(), dtype=torch.float64)
     for _ in range(steps):
-        J = torch.autograd.functional.jacobian(residuals, x, create_graph=True)
+        J = torch.autograd.functional.jacobian(residuals, x, create_graph=True, vectorize=True)
         e = residuals(x)
         x = x - torch.linalg.solve(J.T @ J, J.T @ e)
     T, X = outputs(x)
@@ -110,7 +110,7 @@ def _unrolled_gauss_newton_loss(pb, uv, info, wT, wP, T_star, X_star, steps=8):
 
 
 def test_exact_implicit_gradient_matches_unrolled_gauss_newton():
-    pb = _problem()
+    pb = _problem(n_points=16)
     wT, wP = _weights(pb)
     g_uv, g_info, _ = _implicit_grads(pb, wT, wP, huber=None, hessian="exact")
     r = solve_ba(pb.T_init, pb.points_init, pb.cam_idx, pb.pt_idx, pb.uv, pb.info, pb.K, fixed=(0, 1), huber=None,

@@ -112,15 +112,6 @@ def _outer_sum(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return A[0, :, None] * B[0, None] + A[1, :, None] * B[1, None]
 
 
-def observation_blocks(Jc: np.ndarray, Jp: np.ndarray, e: np.ndarray):
-    """Per-observation Gauss-Newton blocks J^T J and gradients J^T e of (weighted, whitened) rows.
-
-    Jc (2, 6, O), Jp (2, 3, O), e (2, O) -> Hcc (6, 6, O), Hcp (6, 3, O), Hpp (3, 3, O), gc (6, O), gp (3, O).
-    """
-    return (_outer_sum(Jc, Jc), _outer_sum(Jc, Jp), _outer_sum(Jp, Jp),
-            Jc[0] * e[0] + Jc[1] * e[1], Jp[0] * e[0] + Jp[1] * e[1])
-
-
 def assemble_gauss_newton(structure: Structure, Jc: np.ndarray, Jp: np.ndarray, e: np.ndarray,
                           Jc_h: np.ndarray | None = None, Jp_h: np.ndarray | None = None) -> NormalEquations:
     """Normal equations from whitened, weighted Jacobians (observation axis last): gradient J^T e,
