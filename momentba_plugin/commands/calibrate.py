@@ -36,8 +36,8 @@ def add_arguments(parser):
 
 
 def match_errors(matches, model, peaks=None):
-    """(e (M, 2) px, Sigma (M, 2, 2) px^2 float64, flags (M,)) of the covariance step on matches with
-    truth; peaks: `locate_peaks` of matches.response, when already computed (they do not depend on tau)."""
+    """(e (K, 2) px, Sigma (K, 2, 2) px^2 float64, keep (M,) bool) of the covariance step on M matches
+    with truth, for the K kept ones (NAN / EMPTY maps have no estimate); peaks: `locate_peaks` of matches.response, when already computed (they do not depend on tau)."""
     import torch
 
     from momentba_plugin.covariance import CovFlag, locate_peaks
@@ -47,9 +47,8 @@ def match_errors(matches, model, peaks=None):
         res = model.covariance_at(peaks)
     uv = matches.origin + res.mu.double().numpy() * model.cell_size
     e = uv - matches.uv_true
-    flags = res.flags.numpy()
-    keep = (flags & int(CovFlag.NAN | CovFlag.EMPTY)) == 0
-    return e[keep], res.Sigma.double().numpy()[keep], flags[keep]
+    keep = (res.flags.numpy() & int(CovFlag.NAN | CovFlag.EMPTY)) == 0
+    return e[keep], res.Sigma.double().numpy()[keep], keep
 
 
 def nees(e, Sigma):
@@ -67,10 +66,11 @@ def nees_summary(e, Sigma) -> dict:
             "fraction_in_95": float((q <= CHI2_2_95).mean()), "n": int(len(q))}
 
 
-def fit_tau(matches, make_model, target: float = 2.0, grid_points: int = 16, iterations: int = 14):
+def fit_tau(matches, make_model, target: float = 2.0, grid_points: int = 16, iterations: int = 14, bounds=TAU_GRID):
     """tau with mean NEES = target, by a log-spaced grid then bisection in log tau.
 
-    make_model(tau) -> CovarianceModel. Returns (tau, summary dict at tau, bracketed: bool). When
+    make_model(tau) -> CovarianceModel (tau may stand for any parameter Sigma grows with, e.g.
+    structure_scale); bounds: its search interval. Returns (tau, summary dict at tau, bracketed: bool). When
     no grid interval brackets the target, the grid point closest to it (in log NEES) is returned.
     """
     import numpy as np
@@ -85,7 +85,7 @@ def fit_tau(matches, make_model, target: float = 2.0, grid_points: int = 16, ite
         e, S, _ = match_errors(matches, make_model(float(10.0 ** log_tau)), peaks)
         return nees(e, S).mean()
 
-    grid = np.linspace(math.log10(TAU_GRID[0]), math.log10(TAU_GRID[1]), grid_points)
+    grid = np.linspace(math.log10(bounds[0]), math.log10(bounds[1]), grid_points)
     values = np.array([mean_nees(g) for g in grid])
     above = values > target
     cross = np.nonzero(above[:-1] & ~above[1:])[0]  # NEES falls through the target as tau grows
@@ -98,7 +98,7 @@ def fit_tau(matches, make_model, target: float = 2.0, grid_points: int = 16, ite
     else:
         best, bracketed = grid[np.argmin(np.abs(np.log(values / target)))], False
         log.warning("mean NEES %.3g..%.3g over tau in [%g, %g] never crosses %g; using the closest grid point",
-                    values.min(), values.max(), *TAU_GRID, target)
+                    values.min(), values.max(), 10 ** grid[0], 10 ** grid[-1], target)
     tau = float(10.0 ** best)
     e, S, _ = match_errors(matches, make_model(tau), peaks)
     return tau, nees_summary(e, S), bracketed
