@@ -1,0 +1,197 @@
+"""VO settings: dataclasses with defaults for every threshold, loaded from YAML.
+
+A YAML file has one mapping per section (``frontend``, ``initializer``, ``tracking``, ``mapping``,
+``output``); any key it leaves out keeps its default. An unknown section or key, or a value of the
+wrong type, is a ConfigError naming the key and the file.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+from momentba_plugin.errors import ConfigError
+
+FRONTENDS = ("learned", "ncc", "orb")
+COVARIANCES = ("anisotropic", "isotropic", "constant", "structure")
+
+
+@dataclass
+class FrontendConfig:
+    """The similarity tracker. ``options`` go to the tracker's constructor unchanged."""
+
+    kind: str = "ncc"
+    covariance: str = "anisotropic"
+    num_features: int = 1000
+    #: new features closer than this (px) to a live track are not added at a keyframe
+    min_distance_px: float = 10.0
+    options: dict = field(default_factory=dict)
+
+
+@dataclass
+class InitializerConfig:
+    """Two-view initialisation as ORB-SLAM's: H and F scored in parallel, chosen by R_H."""
+
+    min_matches: int = 80
+    ransac_iterations: int = 200
+    ransac_seed: int = 0
+    #: R_H = S_H / (S_H + S_F) above this chooses the homography
+    homography_ratio: float = 0.45
+    #: chi^2 thresholds: 2 dof (homography transfer, reprojection) and 1 dof (epipolar distance)
+    chi2_2dof: float = 5.991
+    chi2_1dof: float = 3.841
+    min_parallax_deg: float = 1.0
+    #: the parallax tested is that of the k-th most parallax-rich point (ORB-SLAM uses k = 50)
+    parallax_rank: int = 50
+    min_triangulated: int = 50
+    min_good_fraction: float = 0.9
+    #: the reference frame is replaced when this many frames passed without success ...
+    max_frames: int = 40
+    #: ... or when fewer than this fraction of its features are still tracked
+    min_track_fraction: float = 0.25
+
+
+@dataclass
+class TrackingConfig:
+    """Frame-to-frame tracking and pose-only optimisation."""
+
+    min_inliers: int = 25
+    huber: float = 5.991
+    pose_rounds: int = 4
+    pose_iterations: int = 10
+    #: tracks whose prediction leaves the image by less than this margin (px) are dropped
+    border_px: float = 4.0
+
+
+@dataclass
+class MappingConfig:
+    """Keyframes, new points, local BA, culling and the memory bound."""
+
+    window: int = 10
+    ba_iterations: int = 15
+    huber: float = 5.991
+    min_fixed_keyframes: int = 2
+    keyframe_min_frames: int = 1
+    keyframe_max_frames: int = 20
+    keyframe_tracked_ratio: float = 0.9
+    keyframe_min_tracks: int = 150
+    #: camera displacement since the last keyframe over the median scene depth
+    keyframe_baseline_ratio: float = 0.08
+    new_point_min_parallax_deg: float = 1.0
+    cull_found_ratio: float = 0.25
+    #: keyframes kept with their observations; older ones keep only their pose (in the outputs)
+    max_keyframes: int = 30
+
+
+@dataclass
+class OutputConfig:
+    """Run outputs: run.json is rewritten every ``json_every`` frames and at the end."""
+
+    json_every: int = 100
+
+
+@dataclass
+class VOConfig:
+    frontend: FrontendConfig = field(default_factory=FrontendConfig)
+    initializer: InitializerConfig = field(default_factory=InitializerConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+    def __post_init__(self):
+        validate(self, "VOConfig")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def with_frontend(self, kind=None, covariance=None) -> "VOConfig":
+        """A copy with the front-end kind and/or covariance mode replaced (None keeps the value)."""
+        fe = replace(self.frontend, kind=kind or self.frontend.kind,
+                     covariance=covariance or self.frontend.covariance)
+        return replace(self, frontend=fe)
+
+
+def validate(cfg: VOConfig, source: str) -> None:
+    """ConfigError naming `source` and the field for values outside their domain."""
+    fe, m = cfg.frontend, cfg.mapping
+    if fe.kind not in FRONTENDS:
+        raise ConfigError(f"{source}: frontend.kind must be one of {', '.join(FRONTENDS)}, got {fe.kind!r}")
+    if fe.covariance not in COVARIANCES:
+        raise ConfigError(f"{source}: frontend.covariance must be one of {', '.join(COVARIANCES)}, "
+                          f"got {fe.covariance!r}")
+    positive = {"frontend.num_features": fe.num_features, "mapping.window": m.window,
+                "mapping.max_keyframes": m.max_keyframes, "tracking.min_inliers": cfg.tracking.min_inliers,
+                "initializer.ransac_iterations": cfg.initializer.ransac_iterations,
+                "output.json_every": cfg.output.json_every}
+    for name, value in positive.items():
+        if value < 1:
+            raise ConfigError(f"{source}: {name} must be >= 1, got {value}")
+    if m.max_keyframes < m.window + 2:
+        raise ConfigError(f"{source}: mapping.max_keyframes ({m.max_keyframes}) must be at least "
+                          f"mapping.window + 2 ({m.window + 2})")
+    if m.min_fixed_keyframes < 1:
+        raise ConfigError(f"{source}: mapping.min_fixed_keyframes must be >= 1 (monocular gauge), "
+                          f"got {m.min_fixed_keyframes}")
+
+
+def _coerce(value, default, key: str, source: str):
+    """`value` converted to the type of `default`; ConfigError naming `key` in `source` otherwise."""
+    if isinstance(default, bool):
+        if isinstance(value, bool):
+            return value
+    elif isinstance(default, int):
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif isinstance(default, float):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif isinstance(default, str):
+        if isinstance(value, str):
+            return value
+    elif isinstance(default, dict):
+        if isinstance(value, dict):
+            return dict(value)
+    raise ConfigError(f"{source}: key '{key}' expects a {type(default).__name__}, got {value!r}")
+
+
+def config_from_dict(data: dict, source: str = "<dict>") -> VOConfig:
+    """VOConfig from nested mappings {section: {key: value}}; unknown keys raise ConfigError."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping of sections, got {type(data).__name__}")
+    base = VOConfig()
+    sections = {f.name: getattr(base, f.name) for f in fields(VOConfig)}
+    built = {}
+    for name, values in data.items():
+        if name not in sections:
+            raise ConfigError(f"{source}: unknown section '{name}'; known: {', '.join(sections)}")
+        if not isinstance(values, dict):
+            raise ConfigError(f"{source}: section '{name}' must be a mapping, got {values!r}")
+        defaults = sections[name]
+        known = {f.name for f in fields(defaults)}
+        updates = {}
+        for key, value in values.items():
+            if key not in known:
+                raise ConfigError(f"{source}: unknown key '{name}.{key}'; known keys of '{name}': "
+                                  f"{', '.join(sorted(known))}")
+            updates[key] = _coerce(value, getattr(defaults, key), f"{name}.{key}", source)
+        built[name] = replace(defaults, **updates)
+    cfg = replace(base, **built)
+    validate(cfg, source)
+    return cfg
+
+
+def load_config(path) -> VOConfig:
+    """VOConfig from a YAML file (see the module docstring)."""
+    import yaml
+
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read the config file ({exc.strerror or exc})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{p}: not valid YAML ({exc})") from None
+    return config_from_dict(data, str(p))

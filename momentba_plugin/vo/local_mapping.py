@@ -1,0 +1,154 @@
+"""Local mapping, run synchronously at each new keyframe: the keyframe decision, new map points from
+candidate tracks, local bundle adjustment over a covisibility window, and outlier removal.
+
+A candidate track (no map point yet) is triangulated between its oldest observation in the map
+and the new keyframe once the ray angle reaches the threshold; until then it keeps being tracked.
+Local BA: the new keyframe and its ``window - 1`` most covisible keyframes are free; the other
+keyframes (still in the map) that see the window's points are fixed. The monocular gauge (pose +
+scale, 7 dof) needs at least ``min_fixed_keyframes`` (default 2) fixed poses: when the covisible
+neighbours outside the window are fewer, the oldest keyframes of the window are fixed as well.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from momentba_plugin.ba import solve_ba
+from momentba_plugin.vo import triangulation as tri
+from momentba_plugin.vo.config import MappingConfig
+from momentba_plugin.vo.map import Keyframe, Map
+from momentba_plugin.vo.poses import orthonormalised
+
+
+def need_keyframe(cfg: MappingConfig, frames_since: int, n_inliers: int, n_inliers_ref: int, n_tracks: int,
+                  baseline_ratio: float) -> bool:
+    """ORB-SLAM-like decision: enough frames passed and (too many frames, tracked map points fell
+    below ratio x the last keyframe's, too few live tracks, or the camera moved far enough relative
+    to the scene depth)."""
+    if frames_since < cfg.keyframe_min_frames:
+        return False
+    return (frames_since >= cfg.keyframe_max_frames
+            or n_inliers < cfg.keyframe_tracked_ratio * n_inliers_ref
+            or n_tracks < cfg.keyframe_min_tracks
+            or baseline_ratio >= cfg.keyframe_baseline_ratio)
+
+
+@dataclass
+class NewPoints:
+    """Triangulation outcome: track ids that got a point and the point ids; track ids rejected
+    (consistent parallax but failed the checks: likely wrong tracks)."""
+
+    track_ids: np.ndarray
+    point_ids: np.ndarray
+    rejected_tracks: np.ndarray
+
+
+def _origins(m: Map, kf: Keyframe, track_ids: np.ndarray):
+    """(origin keyframe per track (list of Keyframe|None), row in it (K,)): the oldest keyframe in
+    the map other than `kf` that has a measured observation of the track."""
+    origin = np.full(len(track_ids), -1)
+    row = np.zeros(len(track_ids), np.int64)
+    kfs = [k for k in m.keyframe_list() if k.id != kf.id]
+    for pos, other in enumerate(kfs):
+        r, found = other.rows_of_tracks(track_ids)
+        found &= origin < 0
+        if found.any():
+            found[found] &= ~other.pending_cov[r[found]]
+            origin[found] = pos
+            row[found] = r[found]
+    return kfs, origin, row
+
+
+def triangulate_new_points(m: Map, kf: Keyframe, K, cfg: MappingConfig, chi2_max: float) -> NewPoints:
+    """Create map points from the candidate tracks of keyframe `kf` (see the module docstring)."""
+    empty = np.zeros(0, np.int64)
+    rows = np.flatnonzero((kf.point_id < 0) & ~kf.pending_cov)
+    if len(rows) == 0:
+        return NewPoints(empty, empty, empty)
+    tids = kf.track_id[rows]
+    kfs, origin, orow = _origins(m, kf, tids)
+    have = origin >= 0
+    rows, tids, origin, orow = rows[have], tids[have], origin[have], orow[have]
+    if len(rows) == 0:
+        return NewPoints(empty, empty, empty)
+    T1 = np.stack([k.T_cw for k in kfs])[origin]
+    flat = np.cumsum([0] + [len(k.uv) for k in kfs])[origin] + orow  # row in the stacked keyframe arrays
+    uv1 = np.concatenate([k.uv for k in kfs])[flat]
+    info1 = np.concatenate([k.info for k in kfs])[flat]
+    uv2, info2 = kf.uv[rows], kf.info[rows]
+    X = tri.triangulate(T1, kf.T_cw, uv1, uv2, K)
+    consistent, parallax = tri.check_points(T1, kf.T_cw, X, uv1, uv2, info1, info2, K, chi2_max=chi2_max,
+                                            min_parallax_deg=cfg.new_point_min_parallax_deg)
+    new = consistent & parallax
+    rejected = parallax & ~consistent
+    if not new.any():
+        return NewPoints(empty, empty, tids[rejected])
+    Xn = X[new]
+    d1 = Xn - tri.camera_centre(T1[new])
+    d2 = Xn - kf.centre
+    normal = d1 / np.linalg.norm(d1, axis=1, keepdims=True) + d2 / np.linalg.norm(d2, axis=1, keepdims=True)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    pids = m.points.add(Xn, kf.id, normal)
+    new_tids = tids[new]
+    for other in m.keyframe_list():
+        r, found = other.rows_of_tracks(new_tids)
+        found[found] &= ~other.pending_cov[r[found]]
+        if not found.any():
+            continue
+        chi2, _ = tri.reprojection_chi2(other.T_cw, Xn[found], other.uv[r[found]], other.info[r[found]], K)
+        ok = chi2 <= chi2_max
+        other.point_id[r[found][ok]] = pids[found][ok]
+    return NewPoints(new_tids, pids, tids[rejected])
+
+
+@dataclass
+class LocalBAResult:
+    """Keyframe ids optimised and fixed, observations used / removed as outliers, BA cost and time."""
+
+    free: list
+    fixed: list
+    n_observations: int
+    n_outliers: int
+    cost_initial: float
+    cost_final: float
+    time_s: float
+
+
+def local_window(m: Map, kf: Keyframe, cfg: MappingConfig):
+    """(free keyframes, fixed keyframes, local point ids (sorted)) for the local BA around `kf`."""
+    covis = m.covisibility(kf)
+    best = sorted(covis, key=lambda i: (-covis[i], -i))[: cfg.window - 1]
+    window = sorted([kf.id] + best)
+    local = np.unique(np.concatenate([m.keyframes[i].point_id for i in window]))
+    local = local[local >= 0]
+    fixed = sorted(i for i, other in m.keyframes.items()
+                   if i not in window and len(local) and np.isin(other.point_id, local).any())
+    free = [i for i in window]
+    while len(fixed) < cfg.min_fixed_keyframes and len(free) > 1:
+        fixed.append(free.pop(0))
+    return [m.keyframes[i] for i in free], [m.keyframes[i] for i in sorted(fixed)], local
+
+
+def local_bundle_adjustment(m: Map, kf: Keyframe, K, cfg: MappingConfig) -> LocalBAResult | None:
+    """Optimise the window around `kf`, update poses and points, detach outlier observations."""
+    free, fixed, local = local_window(m, kf, cfg)
+    kfs = free + fixed
+    if len(local) == 0 or not free:
+        return None
+    kpos, rows, pid, uv, info = m.observations(kfs, local)
+    pidx = np.searchsorted(local, pid)
+    idx, _ = m.points.index(local)
+    T = np.stack([k.T_cw for k in kfs])
+    res = solve_ba(T, m.points.xyz[idx], kpos, pidx, uv, info, K, fixed=tuple(range(len(free), len(kfs))),
+                   huber=cfg.huber, max_iters=cfg.ba_iterations, reject_outliers=True, invalid_info="reject")
+    for k, T_new in zip(free, res.T_cw[: len(free)]):
+        k.T_cw = orthonormalised(T_new)
+    m.points.xyz[idx] = res.points
+    bad = ~np.asarray(res.inliers, bool)
+    for pos in np.unique(kpos[bad]):
+        sel = bad & (kpos == pos)
+        m.detach(kfs[pos], rows[sel])
+    m.update_normals(local)
+    return LocalBAResult([k.id for k in free], [k.id for k in fixed], len(uv), int(bad.sum()),
+                         float(res.cost_initial), float(res.cost_final), float(res.time_s))

@@ -1,0 +1,51 @@
+"""From tracker output (distorted pixels, covariance in distorted px²) to BA measurements:
+undistorted pixels, Sigma_u = J Sigma_d J^T with J = d(undistorted)/d(distorted), W = Sigma_u^-1.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+#: covariances with an eigenvalue below this (px²) are treated as unusable
+MIN_EIGENVALUE = 1e-6
+
+
+def to_undistorted(camera, uv_d: np.ndarray, cov_d: np.ndarray):
+    """(uv (N, 2), cov (N, 2, 2), info (N, 2, 2), ok (N,)) for distorted pixels uv_d (N, 2) with
+    covariances cov_d (N, 2, 2) px² of the distorted image. Rows with ok False (undistortion did not
+    converge, non-finite or not positive-definite covariance) hold identity covariances and must not
+    be used."""
+    uv_d = np.asarray(uv_d, np.float64)
+    cov_d = np.asarray(cov_d, np.float64)
+    n = len(uv_d)
+    eye = np.broadcast_to(np.eye(2), (n, 2, 2))
+    if n == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros((0, 2, 2)), np.zeros(0, bool)
+    if camera.is_distorted:
+        uv, ok = camera.undistort_points(uv_d, return_mask=True)
+        J = np.array(eye)
+        if ok.any():
+            J[ok] = camera.undistortion_jacobian(uv_d[ok])
+        cov = J @ cov_d @ J.transpose(0, 2, 1)
+    else:
+        uv, ok, cov = uv_d.copy(), np.ones(n, bool), cov_d.copy()
+    cov = 0.5 * (cov + cov.transpose(0, 2, 1))
+    a, b, d = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    lam_min = 0.5 * (a + d) - np.sqrt(0.25 * (a - d) ** 2 + b * b)
+    ok &= np.isfinite(cov).all(axis=(1, 2)) & np.isfinite(uv).all(axis=1) & (lam_min > MIN_EIGENVALUE)
+    cov = np.where(ok[:, None, None], cov, eye)
+    det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
+    info = np.stack([np.stack([cov[:, 1, 1], -cov[:, 0, 1]], -1), np.stack([-cov[:, 1, 0], cov[:, 0, 0]], -1)], 1)
+    info = info / det[:, None, None]
+    return np.where(ok[:, None], uv, 0.0), cov, info, ok
+
+
+def covariance_summary(cov: np.ndarray) -> dict:
+    """Statistics of covariances (N, 2, 2) px²: trace and anisotropy (sqrt(lambda_max / lambda_min))."""
+    if len(cov) == 0:
+        return {"count": 0}
+    a, b, d = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    half = np.sqrt(0.25 * (a - d) ** 2 + b * b)
+    lmax, lmin = 0.5 * (a + d) + half, np.maximum(0.5 * (a + d) - half, 1e-12)
+    tr, an = a + d, np.sqrt(lmax / lmin)
+    return {"count": int(len(cov)), "trace_mean": float(tr.mean()), "trace_median": float(np.median(tr)),
+            "anisotropy_mean": float(an.mean()), "anisotropy_median": float(np.median(an))}
