@@ -1,11 +1,48 @@
-"""`momentba run`: not built yet (see the open issues); exits non-zero rather than pretend."""
-import sys
+"""`momentba run SEQUENCE --out DIR`: the monocular VO over a sequence.
+
+Writes DIR/trajectory.txt (TUM, T_wc, one line per tracked frame, flushed as it goes),
+DIR/keyframes.txt and DIR/run.json (see `momentba_plugin.vo.runner`). Exit status 0 when the
+sequence was processed, 130 when interrupted (the outputs then hold the frames done).
+"""
+from __future__ import annotations
+
+FORMATS = ("auto", "euroc", "tartanair", "kitti", "tum", "folder", "synthetic")
+#: = vo.config.FRONTENDS / COVARIANCES, spelled out so that `momentba --help` stays light
+FRONTENDS = ("learned", "ncc", "orb")
+COVARIANCES = ("anisotropic", "isotropic", "constant", "structure")
 
 
 def add_arguments(parser):
-    parser.add_argument("args", nargs="*", help="(not built yet)")
+    parser.add_argument("sequence", metavar="SEQUENCE", help="dataset folder or synthetic:SCENE[:frames[:seed]]")
+    parser.add_argument("--out", required=True, help="output folder (created)")
+    parser.add_argument("--format", choices=FORMATS, default="auto", help="sequence format (default: detect)")
+    parser.add_argument("--frontend", choices=FRONTENDS, default=None,
+                        help="front-end (default: the config's, ncc without a config)")
+    parser.add_argument("--cov", choices=COVARIANCES, default=None,
+                        help="covariance mode (default: the config's, anisotropic without a config)")
+    parser.add_argument("--config", default=None, help="YAML file with VO settings (see eval/configs/)")
+    parser.add_argument("--max-frames", type=int, default=None, help="process at most N frames")
+
+
+def _print_summary(summary: dict) -> None:
+    t = summary["timings_ms_per_frame"]
+    print(f"{summary['status']}: {summary['frames_tracked']}/{summary['frames_total']} frames tracked, "
+          f"{summary['frames_lost']} lost, {summary['keyframes']} keyframes, "
+          f"{summary['fps']:.1f} fps ({t['process']:.1f} ms/frame, loading {t['load']:.1f} ms/frame)")
 
 
 def run(args) -> int:
-    print("momentba run: not built yet", file=sys.stderr)
-    return 3
+    from momentba_plugin.io import load_sequence
+    from momentba_plugin.vo.config import VOConfig, load_config
+    from momentba_plugin.vo.runner import run_sequence
+
+    config = load_config(args.config) if args.config else VOConfig()
+    config = config.with_frontend(args.frontend, args.cov)
+    sequence = load_sequence(args.sequence, format=args.format)
+    settings = {"sequence": args.sequence, "format": sequence.format, "frontend": config.frontend.kind,
+                "covariance": config.frontend.covariance, "config_file": args.config, "max_frames": args.max_frames}
+    summary = run_sequence(sequence, args.out, config, max_frames=args.max_frames, quiet=args.quiet,
+                           settings=settings)
+    if not args.quiet:
+        _print_summary(summary)
+    return 0 if summary["status"] == "finished" else 130

@@ -1,0 +1,207 @@
+"""The run loop behind `momentba run`: frames -> VisualOdometry -> incremental outputs.
+
+Writes into ``out``:
+- ``trajectory.txt``: TUM, ``T_wc``, the sequence's own timestamps, one line per frame with a pose,
+  flushed line by line (a crash keeps every pose written);
+- ``keyframes.txt``: TUM, the final pose of each keyframe, written when it leaves the map;
+- ``run.json``: settings, versions, per-stage timings, frames tracked / lost, ``frame_indices`` (the
+  sequence index of each trajectory row), ``frames_total``, covariance statistics; rewritten every
+  ``config.output.json_every`` frames and at the end (atomically: a reader never sees half a file).
+
+SIGTERM and Ctrl-C stop the loop after the current frame; the outputs are then completed as at a
+normal end, with ``status`` "interrupted". A frame that cannot be read is skipped and logged; its
+index is listed in ``skipped_frame_indices``.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from momentba_plugin.errors import ConfigError, DatasetError
+from momentba_plugin.io.trajectory import TrajectoryWriter
+from momentba_plugin.vo.config import VOConfig
+from momentba_plugin.vo.odometry import VisualOdometry
+
+log = logging.getLogger(__name__)
+
+
+def versions() -> dict:
+    """Versions of the software that produced a run."""
+    import cv2
+
+    import momentba_plugin
+
+    out = {"momentba": momentba_plugin.__version__, "python": platform.python_version(),
+           "numpy": np.__version__, "opencv": cv2.__version__}
+    if "torch" in sys.modules:
+        out["torch"] = sys.modules["torch"].__version__
+    return out
+
+
+class _StopFlag:
+    """Turns SIGTERM into a request to stop after the current frame (restored on exit)."""
+
+    def __init__(self):
+        self.requested = None
+        self._old = None
+
+    def __enter__(self):
+        try:
+            self._old = signal.signal(signal.SIGTERM, self._handle)
+        except ValueError:  # not the main thread: no signal handling
+            self._old = None
+        return self
+
+    def _handle(self, signum, _frame):
+        self.requested = signal.Signals(signum).name
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGTERM, self._old)
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=1, default=float))
+    os.replace(tmp, path)
+
+
+def _sequence_rate(timestamps: np.ndarray) -> float:
+    """Frames per second of the sequence from its timestamps (median interval)."""
+    if len(timestamps) < 2:
+        return float("nan")
+    dt = np.median(np.diff(timestamps))
+    return float(1.0 / dt) if dt > 0 else float("nan")
+
+
+class Runner:
+    """One run of `VisualOdometry` over a sequence into the folder `out`."""
+
+    def __init__(self, sequence, out, config: VOConfig | None = None, *, max_frames=None, quiet=False,
+                 settings: dict | None = None, tracker=None):
+        self.sequence = sequence
+        self.out = Path(out)
+        self.config = config or VOConfig()
+        if max_frames is not None and int(max_frames) < 1:
+            raise ConfigError(f"--max-frames: expected an integer >= 1, got {max_frames}")
+        self.frames_total = len(sequence) if max_frames is None else min(len(sequence), int(max_frames))
+        self.quiet = quiet
+        self.settings = dict(settings or {})
+        self.tracker = tracker
+        self.skipped: list = []
+        self.processed = 0
+        self.timings = {"load": 0.0, "process": 0.0}
+        self.status = "running"
+        self.wall_s = 0.0
+
+    def _summary(self, vo: VisualOdometry, keyframes_written: int) -> dict:
+        idx = list(map(int, vo.frame_indices))
+        done = set(idx)
+        skipped = set(self.skipped)
+        seen = range(self.processed_until + 1)
+        lost = [i for i in seen if i not in done and i not in skipped]
+        stage = {k: round(v, 4) for k, v in sorted(vo.timings.items())}
+        n = max(self.processed, 1)
+        rate = _sequence_rate(np.asarray(self.sequence.timestamps[: self.frames_total], float))
+        fps = self.processed / self.timings["process"] if self.timings["process"] > 0 else float("nan")
+        wall_fps = self.processed / self.wall_s if self.wall_s > 0 else float("nan")
+        return {
+            "status": self.status,
+            "sequence": {"name": self.sequence.name, "format": self.sequence.format,
+                         "camera": self.sequence.camera.to_dict(), "rate_hz": rate},
+            "settings": {**self.settings, "config": self.config.to_dict()},
+            "versions": versions(),
+            "frames_total": self.frames_total,
+            "frames_processed": self.processed,
+            "frames_tracked": len(idx),
+            "frames_lost": len(lost),
+            "lost_frame_indices": lost,
+            "skipped_frame_indices": sorted(skipped),
+            "frame_indices": idx,
+            "keyframes": keyframes_written,
+            "maps": vo.maps,
+            "counters": dict(vo.counters),
+            "timings_s": {"total_wall": round(self.wall_s, 4), "load": round(self.timings["load"], 4),
+                          "process": round(self.timings["process"], 4), "stages": stage},
+            "timings_ms_per_frame": {k: round(1000 * v / n, 3) for k, v in
+                                     {"load": self.timings["load"], "process": self.timings["process"],
+                                      **vo.timings}.items()},
+            "fps": fps,
+            "fps_with_loading": wall_fps,
+            "real_time_factor": wall_fps / rate if np.isfinite(rate) else None,
+            "covariance": {"mode": self.config.frontend.covariance, **vo.statistics()},
+        }
+
+    def run(self) -> dict:
+        """Process the frames; returns the final run.json content."""
+        from tqdm import tqdm
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        vo = VisualOdometry(self.sequence.camera, self.config, tracker=self.tracker)
+        json_path = self.out / "run.json"
+        self.processed_until = -1
+        kf_count = 0
+        t_start = time.perf_counter()
+        show = not self.quiet and sys.stderr.isatty()
+        with TrajectoryWriter(self.out / "trajectory.txt") as traj, \
+                TrajectoryWriter(self.out / "keyframes.txt") as kfs, _StopFlag() as stop:
+
+            def flush():
+                nonlocal kf_count
+                for _, ts, T in vo.pop_poses():
+                    traj.write(ts, T)
+                for _, _, ts, T in vo.pop_keyframes():
+                    kfs.write(ts, T)
+                    kf_count += 1
+
+            try:
+                for i in tqdm(range(self.frames_total), disable=not show, unit="frame", desc="momentba run"):
+                    if stop.requested:
+                        break
+                    t0 = time.perf_counter()
+                    try:
+                        frame = self.sequence[i]
+                    except (DatasetError, OSError, ValueError) as exc:
+                        log.warning("frame %d: unreadable, skipped (%s)", i, exc)
+                        self.skipped.append(i)
+                        self.processed_until = i
+                        continue
+                    t1 = time.perf_counter()
+                    vo.process(frame)
+                    t2 = time.perf_counter()
+                    self.timings["load"] += t1 - t0
+                    self.timings["process"] += t2 - t1
+                    self.processed += 1
+                    self.processed_until = i
+                    flush()
+                    if self.processed % self.config.output.json_every == 0:
+                        self.wall_s = time.perf_counter() - t_start
+                        _write_json(json_path, self._summary(vo, kf_count))
+                self.status = "interrupted" if stop.requested else "finished"
+                if stop.requested:
+                    log.warning("%s received: stopping after frame %d", stop.requested, self.processed_until)
+            except KeyboardInterrupt:
+                self.status = "interrupted"
+                log.warning("interrupted: stopping after frame %d", self.processed_until)
+            finally:
+                vo.finish()
+                flush()
+                self.wall_s = time.perf_counter() - t_start
+                if self.status == "running":
+                    self.status = "failed"
+                summary = self._summary(vo, kf_count)
+                _write_json(json_path, summary)
+        return summary
+
+
+def run_sequence(sequence, out, config: VOConfig | None = None, **kwargs) -> dict:
+    """Run the VO over `sequence` into folder `out` (see `Runner`); returns run.json's content."""
+    return Runner(sequence, out, config, **kwargs).run()
