@@ -77,6 +77,12 @@ def configure(feature_shared, max_outliers_ratio: float = 0.9) -> None:
     _context = PyslamContext(feature_shared, float(max_outliers_ratio))
 
 
+def reset() -> None:
+    """Forget the pyslam context (done by `uninstall`)."""
+    global _context
+    _context = None
+
+
 def _inv_level_sigmas2() -> np.ndarray:
     if _context is None:
         raise ConfigError("adapters.pyslam.optimizer: not configured; call adapters.pyslam.install() "
