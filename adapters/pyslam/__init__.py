@@ -53,8 +53,7 @@ def cpp_core_requested() -> bool:
     env = os.environ.get("PYSLAM_USE_CPP")
     if env is not None:
         return env.strip().lower() in _TRUE
-    params = importlib.import_module(_MODULES["params"]).Parameters
-    return bool(getattr(params, "USE_CPP_CORE", False))
+    return bool(getattr(_import(_MODULES["params"]).Parameters, "USE_CPP_CORE", False))
 
 
 def _refuse_cpp(reason: str):
@@ -64,12 +63,16 @@ def _refuse_cpp(reason: str):
         "(or set USE_CPP_CORE = False in pyslam/config_parameters.py) before importing pyslam.slam")
 
 
-def _import_pyslam() -> dict:
+def _import(name: str):
     try:
-        return {key: importlib.import_module(name) for key, name in _MODULES.items()}
+        return importlib.import_module(name)
     except ImportError as exc:
-        raise ConfigError(f"adapters.pyslam.install: cannot import pyslam ({exc}); put pyslam's repository on "
+        raise ConfigError(f"adapters.pyslam: cannot import {name} ({exc}); put pyslam's repository on "
                           "PYTHONPATH and activate its environment (see adapters/pyslam/README.md)") from exc
+
+
+def _import_pyslam() -> dict:
+    return {key: _import(name) for key, name in _MODULES.items()}
 
 
 def _rebind(replacements: dict, patches: list) -> None:
