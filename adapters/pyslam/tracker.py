@@ -31,7 +31,6 @@ returned as ``cov_cur``.
 from __future__ import annotations
 
 import dataclasses
-import logging
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -42,8 +41,6 @@ import torch
 from adapters.pyslam.attach import Detection
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.tracker import SimilarityTracker
-
-log = logging.getLogger(__name__)
 
 TRACKER_TYPE = "MOMENTBA"  #: tracker_type / detector_type / descriptor_type name of this tracker
 DETECTIONS_KEPT = 8  #: recorded detections (images) kept for `detection_for`
