@@ -17,8 +17,11 @@ from adapters.pyslam.tracker import TRACKER_TYPE, MomentBAFeatureTracker
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.tracker import TrackerOptions
 
+#: eig_min = 1 px^2: no keypoint is weighted tighter than pyslam's level-0 sigma (1 px), so the 5.991
+#: outlier test is never stricter than with ORB; the self-similarity moments are not calibrated against
+#: cross-frame match errors (their smallest eigenvalues are ~0.01-0.1 px^2).
 _COMMON = dict(num_features=1000, num_levels=1, scale_factor=1.2, sigma_level0=1.0, match_ratio_test=0.8,
-               max_descriptor_distance=1.0, tracker_type=TRACKER_TYPE, covariance="anisotropic")
+               max_descriptor_distance=1.0, tracker_type=TRACKER_TYPE, covariance="anisotropic", eig_min=1.0)
 
 #: NCC similarity, anisotropic moment covariances (no trained weights needed).
 MOMENTBA_NCC = dict(_COMMON, kind="ncc")
