@@ -116,11 +116,12 @@ def window_moments(
         cmax = cmax.masked_fill(bad, 0.0)
 
     # E = exp(C/tau - shift), shift only when needed (exact: it cancels in P).
+    # (in place after the one allocation: the scalar multiply's backward does not need its output)
     logits = C * (1.0 / tau)
     top = cmax * (1.0 / tau)
     if N and float(top.abs().max()) > _UNSHIFTED_LIMIT.get(dtype, 30.0):
         shift = top
-        logits = logits - shift[:, None, None]
+        logits.sub_(shift[:, None, None])
     else:
         shift = torch.zeros_like(top)
     E = logits.exp() if want_entropy else logits.exp_()
@@ -148,7 +149,7 @@ def window_moments(
     Zs = torch.where(broken, torch.ones_like(Z), Z)
 
     sxx, syy, sxy = M[:, 0, 2] / Zs, M[:, 2, 0] / Zs, M[:, 1, 1] / Zs
-    raw = torch.stack([torch.stack([sxx, sxy], -1), torch.stack([sxy, syy], -1)], -2)
+    raw = torch.stack([sxx, sxy, sxy, syy], -1).view(N, 2, 2)
     Sigma, eig = clamp_eigenvalues(raw, eig_min, eig_max)
     big = eig_max * torch.eye(2, dtype=dtype, device=C.device)
     Sigma = torch.where(uninformative[:, None, None], big, Sigma)

@@ -23,10 +23,15 @@ _U = torch.tensor([-1.0, 0.0, 1.0])
 
 
 def argmax_2d(C: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Max value (N,) and its (ix, iy) integer cell, long (N,), of maps C (N, H, W). NaN wins (propagates)."""
-    W = C.shape[2]
-    peak, idx = torch.max(C.detach().flatten(1), dim=1)
-    return peak, idx % W, idx // W
+    """Max value (N,) and its (ix, iy) integer cell, long (N,), of maps C (N, H, W). NaN wins (propagates).
+
+    Row maxima first (a vectorised `amax`), then the argmax within the winning row: cheaper on CPU
+    than an argmax over the flattened map.
+    """
+    C = C.detach()
+    peak, iy = C.amax(2).max(1)
+    ix = C[torch.arange(C.shape[0], device=C.device), iy].argmax(1)
+    return peak, ix, iy
 
 
 def subpixel_offset(C: torch.Tensor, ix: torch.Tensor, iy: torch.Tensor,
@@ -41,12 +46,11 @@ def subpixel_offset(C: torch.Tensor, ix: torch.Tensor, iy: torch.Tensor,
     cx = ix.clamp(1, max(W - 2, 1))
     cy = iy.clamp(1, max(H - 2, 1))
     u = torch.arange(-1, 2, device=C.device)
-    rows = (cy[:, None] + u).clamp(0, H - 1)  # (N, 3)
-    cols = (cx[:, None] + u).clamp(0, W - 1)
-    n = torch.arange(N, device=C.device)[:, None, None]
-    f = C[n, rows[:, :, None], cols[:, None, :]]  # (N, 3, 3): f[v, u]
+    offsets = (u[:, None] * W + u[None, :]).flatten()  # 3x3 neighbourhood in flat cells, row-major
+    flat_idx = ((cy * W + cx)[:, None] + offsets).clamp(0, H * W - 1)  # (N, 9)
+    f = torch.gather(C.flatten(1), 1, flat_idx).view(N, 3, 3)  # f[v, u]
     if valid is not None:
-        border = border | ~valid[n, rows[:, :, None], cols[:, None, :]].flatten(1).all(1)
+        border = border | ~torch.gather(valid.flatten(1), 1, flat_idx).all(1)
     if W < 3 or H < 3:
         border = torch.ones_like(border)
     f = torch.where(border[:, None, None] | ~torch.isfinite(f), torch.zeros_like(f), f)

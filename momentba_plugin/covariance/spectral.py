@@ -48,7 +48,7 @@ def spectral_map(
     out_a = mean_f + slope * h
     out_c = mean_f - slope * h
     out_b = slope * b
-    out = torch.stack([torch.stack([out_a, out_b], -1), torch.stack([out_b, out_c], -1)], -2)
+    out = torch.stack([out_a, out_b, out_b, out_c], -1).view(*out_a.shape, 2, 2)
     eig = torch.stack([torch.where(separated, f1, mean_f), torch.where(separated, f2, mean_f)], -1)
     return out, eig
 
