@@ -58,8 +58,11 @@ class TrackingConfig:
     huber: float = 5.991
     pose_rounds: int = 4
     pose_iterations: int = 10
-    #: tracks whose prediction leaves the image by less than this margin (px) are dropped
+    #: tracks closer than this to the image border (px) are dropped
     border_px: float = 4.0
+    #: a mapped track whose chi^2 after pose optimisation exceeds this ends (gross error); milder
+    #: outliers are only left out of that frame's pose
+    drop_chi2: float = 25.0
 
 
 @dataclass
@@ -71,7 +74,7 @@ class MappingConfig:
     huber: float = 5.991
     min_fixed_keyframes: int = 2
     keyframe_min_frames: int = 1
-    keyframe_max_frames: int = 20
+    keyframe_max_frames: int = 10
     keyframe_tracked_ratio: float = 0.9
     keyframe_min_tracks: int = 150
     #: camera displacement since the last keyframe over the median scene depth

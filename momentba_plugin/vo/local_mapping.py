@@ -21,15 +21,15 @@ from momentba_plugin.vo.map import Keyframe, Map
 from momentba_plugin.vo.poses import orthonormalised
 
 
-def need_keyframe(cfg: MappingConfig, frames_since: int, n_inliers: int, n_inliers_ref: int, n_tracks: int,
+def need_keyframe(cfg: MappingConfig, frames_since: int, n_mapped: int, n_mapped_ref: int, n_tracks: int,
                   baseline_ratio: float) -> bool:
     """ORB-SLAM-like decision: enough frames passed and (too many frames, tracked map points fell
-    below ratio x the last keyframe's, too few live tracks, or the camera moved far enough relative
-    to the scene depth)."""
+    below ratio x those at the last keyframe, too few live tracks, or the camera moved far enough
+    relative to the scene depth)."""
     if frames_since < cfg.keyframe_min_frames:
         return False
     return (frames_since >= cfg.keyframe_max_frames
-            or n_inliers < cfg.keyframe_tracked_ratio * n_inliers_ref
+            or n_mapped < cfg.keyframe_tracked_ratio * n_mapped_ref
             or n_tracks < cfg.keyframe_min_tracks
             or baseline_ratio >= cfg.keyframe_baseline_ratio)
 

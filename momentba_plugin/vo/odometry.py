@@ -114,7 +114,7 @@ class VisualOdometry:
         self._last_index = -1
         self._before_index = -1
         self._since_kf = 0
-        self._inliers_at_kf = 0
+        self._mapped_at_kf = 0
         self._cov_sum = np.zeros(3)    # trace, anisotropy, count of the measurements used
         self._frame_to_world = np.eye(4)
 
@@ -344,7 +344,7 @@ class VisualOdometry:
         self._backfill(st, kf0, kf1)
         self.state = TRACKING
         self._since_kf = 0
-        self._inliers_at_kf = int((tr.point_id >= 0).sum())
+        self._mapped_at_kf = int(tr.mapped.sum())
         self._rebase(cur)
         self._append_new_rows(kf1)
         self._init = None
@@ -445,19 +445,22 @@ class VisualOdometry:
                             f"tracks followed, {int(use.sum())} with map points)")
             return
         self._measure_stats(tf.cov[use][inl])
+        # an outlier of one frame stays (5% of correct matches fail a 95% test); a gross one ends its track
+        chi2, _ = tri.reprojection_chi2(T, self.map.points.xyz[idx[use]], tf.uv[use], tf.info[use], self.K)
         keep = tf.ok.copy()
-        keep[np.flatnonzero(use)[~inl]] = False  # outlier tracks: likely drifted, dropped
+        keep[np.flatnonzero(use)[chi2 > cfg_t.drop_chi2]] = False
         self.tracks.keep(keep)
         self.tracks.update(tf.uv_d[keep], tf.uv[keep], tf.cov[keep], tf.info[keep])
         self._set_last(cur.index, T)
         self._since_kf += 1
+        n_mapped = int(self.tracks.mapped.sum())
         baseline = np.linalg.norm(tri.camera_centre(T) - newest.centre) / max(self._median_depth(T), 1e-9)
-        if lm.need_keyframe(self.config.mapping, self._since_kf, n_inl, self._inliers_at_kf, len(self.tracks),
+        if lm.need_keyframe(self.config.mapping, self._since_kf, n_mapped, self._mapped_at_kf, len(self.tracks),
                             baseline):
             t0 = time.perf_counter()
             self._keyframe(cur)
             self.timings["mapping"] += time.perf_counter() - t0
-            self._inliers_at_kf = int((self.tracks.point_id >= 0).sum())
+            self._mapped_at_kf = int(self.tracks.mapped.sum())
         self._emit(cur.index, cur.timestamp, self._T_last)
 
     def _keyframe(self, cur: _Frame) -> None:
@@ -475,11 +478,9 @@ class VisualOdometry:
         if ba is not None:
             self.counters["ba_outliers"] += ba.n_outliers
             self.timings["local_ba"] += ba.time_s
-        # the current frame's pose is the keyframe's (refined); its outlier observations end their tracks
+        # the current frame's pose is the keyframe's (refined). A track whose observation here was a
+        # BA outlier keeps its point: its next keyframe row measures the point again
         self._T_last = kf.T_cw
-        rows, found = kf.rows_of_tracks(tr.track_id)
-        detached = found & (tr.point_id >= 0) & (kf.point_id[rows] < 0)
-        tr.keep(~detached)
         removed = m.cull_points(kf.id, cfg_m.cull_found_ratio, tr.point_id[tr.point_id >= 0])
         tr.point_id[np.isin(tr.point_id, removed)] = -1
         self._retire(m.forget_old_keyframes())
