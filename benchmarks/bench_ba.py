@@ -233,9 +233,9 @@ def main(argv=None) -> int:
         cost0 = ba_cost(pb.T_init, pb.points_init, pb.cam_idx, pb.pt_idx, pb.uv, pb.info, pb.K, huber=HUBER)
         print(f"\n## {n_c} keyframes / {n_p} points / {len(pb.uv)} observations, fixed {pb.fixed}, "
               f"start cost {cost0:.1f}")
-        print("| solver | final cost (ours) | iterations | wall s | time / g2o | note |")
-        print("|---|---:|---:|---:|---:|---|")
-        rows, g2o_time = [], None
+        print("| solver | final cost (ours) | (cost - g2o) / g2o | iterations | wall s | time / g2o | note |")
+        print("|---|---:|---:|---:|---:|---:|---|")
+        rows, g2o_time, g2o_cost = [], None, None
         for name in args.solvers:
             try:
                 reps = args.repeat if name in ("ours", "g2o") else 1
@@ -249,13 +249,14 @@ def main(argv=None) -> int:
                 rows.append((name, None, None, None, f"failed: {type(exc).__name__}: {str(exc)[:90]}"))
                 continue
             if name == "g2o":
-                g2o_time = wall
+                g2o_time, g2o_cost = wall, cost
             rows.append((name, cost, iters, wall, note))
         for name, cost, iters, wall, note in rows:
             ratio = f"{wall / g2o_time:.2f}" if (wall is not None and g2o_time) else "-"
             c = f"{cost:.4f}" if cost is not None else "-"
             w = f"{wall:.3f}" if wall is not None else "-"
-            print(f"| {name} | {c} | {iters if iters is not None else '-'} | {w} | {ratio} | {note} |")
+            rel = f"{(cost - g2o_cost) / g2o_cost:+.1e}" if (cost is not None and g2o_cost) else "-"
+            print(f"| {name} | {c} | {rel} | {iters if iters is not None else '-'} | {w} | {ratio} | {note} |")
     return 0
 
 

@@ -3,8 +3,10 @@
 Unknowns: a 6-vector per free camera (left twist, translation first) and a 3-vector per free point.
 The system ``[[Hcc, Hcp], [Hcp^T, Hpp]] [dc; dp] = [bc; bp]`` is reduced to the camera system
 ``S dc = bc - Hcp Hpp^-1 bp`` with ``S = Hcc - Hcp Hpp^-1 Hcp^T``. With ``Hpp = L L^T`` per point
-(closed-form batched 3x3 Cholesky), ``G = Hcp L^-T`` is a dense (6F, 3P) matrix and the reduction
-is the single BLAS product ``G G^T``; S is factorised by dense Cholesky (scipy).
+(closed-form batched 3x3 Cholesky), ``G = Hcp L^-T`` and the reduction is ``S -= G G^T``, done as
+one BLAS product per chunk of points (points ordered by first camera, so a chunk's cameras form a
+narrow band in a VO window; small problems are a single dense chunk); S is factorised by dense
+Cholesky (scipy).
 """
 from __future__ import annotations
 
@@ -66,8 +68,8 @@ class Structure:
     """Which observations touch which free unknowns; fixed for one set of active observations.
 
     ``fc``/``fp`` (O,): free camera / point id of each active observation, -1 when fixed.
-    ``g_index`` (3, 6, B): flat positions in the dense, point-major (3P, 6F) matrix G^T of each
-    entry of the cross blocks.
+    ``chunks``: the points split into groups (ordered by their first camera) whose cameras span a
+    narrow band; each chunk is a `GChunk`, one dense block of G^T.
     """
 
     n_cam: int
@@ -78,7 +80,7 @@ class Structure:
     pt_seg: Segments
     cross: np.ndarray          # observations with both a free camera and a free point
     duplicates: bool           # some (camera, point) pair observed twice
-    g_index: np.ndarray
+    chunks: list
 
     @classmethod
     def build(cls, fc: np.ndarray, fp: np.ndarray, n_cam: int, n_pt: int) -> "Structure":
@@ -87,10 +89,54 @@ class Structure:
         cross = np.flatnonzero((fc >= 0) & (fp >= 0))
         bc, bp = fc[cross], fp[cross]
         key = bc * max(n_pt, 1) + bp
-        rows = 3 * bp[None, None, :] + np.arange(3)[:, None, None]
-        cols = 6 * bc[None, None, :] + np.arange(6)[None, :, None]
         return cls(n_cam, n_pt, fc, fp, Segments(cam_obs, fc[cam_obs], n_cam), Segments(pt_obs, fp[pt_obs], n_pt),
-                   cross, bool(np.unique(key).size < key.size), rows * (6 * n_cam) + cols)
+                   cross, bool(np.unique(key).size < key.size), GChunk.split(bc, bp, n_pt))
+
+
+#: Target number of G^T rows (3 per point) in one chunk: big enough for BLAS, small enough that the
+#: cameras of a chunk form a narrow band in a VO window.
+CHUNK_ROWS = 1536
+
+
+@dataclass
+class GChunk:
+    """One dense block of G^T (3 n_points, 6 n_cams): points ``points`` (free ids), cameras
+    ``c0 .. c0 + n_cams - 1``; ``obs`` indexes the cross observations it holds and ``index``
+    (3, 6, len(obs)) their flat positions in the block."""
+
+    points: np.ndarray
+    c0: int
+    n_cams: int
+    obs: np.ndarray
+    index: np.ndarray
+
+    @staticmethod
+    def split(bc: np.ndarray, bp: np.ndarray, n_pt: int) -> list:
+        """Chunks of points sorted by their first observing camera (a loop over chunks only)."""
+        if bc.size == 0:
+            return []
+        first = np.full(n_pt, np.iinfo(np.int64).max)
+        np.minimum.at(first, bp, bc)
+        seen = np.flatnonzero(first < np.iinfo(np.int64).max)
+        order = seen[np.argsort(first[seen], kind="stable")]
+        rank = np.empty(n_pt, dtype=np.int64)
+        rank[order] = np.arange(order.size)
+        per = max(CHUNK_ROWS // 3, 1)
+        obs_chunk = rank[bp] // per
+        by_chunk = np.argsort(obs_chunk, kind="stable")
+        bounds = np.searchsorted(obs_chunk[by_chunk], np.arange(0, order.size // per + 2))
+        chunks = []
+        for k in range(len(bounds) - 1):
+            obs = by_chunk[bounds[k]:bounds[k + 1]]
+            if obs.size == 0:
+                continue
+            pts = order[k * per:(k + 1) * per]
+            c0, c1 = int(bc[obs].min()), int(bc[obs].max())
+            local_p = rank[bp[obs]] - k * per
+            rows = 3 * local_p[None, None, :] + np.arange(3)[:, None, None]
+            cols = 6 * (bc[obs] - c0)[None, None, :] + np.arange(6)[None, :, None]
+            chunks.append(GChunk(pts, c0, c1 - c0 + 1, obs, rows * (6 * (c1 - c0 + 1)) + cols))
+        return chunks
 
 
 @dataclass
@@ -186,21 +232,25 @@ class ReducedSystem:
         self.Linv, ok = cholesky3_inverse(Hpp)
         self.singular_points = ~ok
         self.F, self.P = F, P
+        self.blocks = []
         if F == 0:
-            self.Gt = np.zeros((3 * P, 0))
             self.factor = None
             return
         Lb = np.ascontiguousarray(self.Linv[s.fp[s.cross]].transpose(1, 2, 0))  # (3, 3, B): Lb[b, m]
         Hcp = ne.Hcp
         # G^T blocks L^-1 Hcp^T, (3, 6, B)
         Gt_obs = Lb[:, 0, None] * Hcp[None, :, 0] + Lb[:, 1, None] * Hcp[None, :, 1] + Lb[:, 2, None] * Hcp[None, :, 2]
-        Gt = np.zeros(18 * F * P)
-        if s.duplicates:
-            np.add.at(Gt, s.g_index, Gt_obs)
-        else:
-            Gt[s.g_index] = Gt_obs
-        self.Gt = Gt.reshape(3 * P, 6 * F)
-        S = -(self.Gt.T @ self.Gt)
+        S = np.zeros((6 * F, 6 * F))
+        for ch in s.chunks:              # S -= G G^T, one BLAS product per chunk (camera band)
+            Gc = np.zeros(18 * len(ch.points) * ch.n_cams)
+            if s.duplicates:
+                np.add.at(Gc, ch.index, Gt_obs[..., ch.obs])
+            else:
+                Gc[ch.index] = Gt_obs[..., ch.obs]
+            Gc = Gc.reshape(3 * len(ch.points), 6 * ch.n_cams)
+            band = slice(6 * ch.c0, 6 * (ch.c0 + ch.n_cams))
+            S[band, band] -= Gc.T @ Gc
+            self.blocks.append((ch, band, Gc))
         blocks = S.reshape(F, 6, F, 6)
         ar = np.arange(F)
         blocks[ar, :, ar, :] += Hcc
@@ -213,8 +263,12 @@ class ReducedSystem:
         """Solve for the right-hand sides rc (F, 6), rp (P, 3); returns (dc (F, 6), dp (P, 3))."""
         z = np.einsum("pij,pj->pi", self.Linv, rp)
         if self.F:
-            dc = scipy.linalg.cho_solve(self.factor, rc.ravel() - self.Gt.T @ z.ravel(), check_finite=False)
-            z = z - (self.Gt @ dc).reshape(self.P, 3)
+            rhs = rc.ravel().copy()
+            for ch, band, Gc in self.blocks:
+                rhs[band] -= Gc.T @ z[ch.points].ravel()
+            dc = scipy.linalg.cho_solve(self.factor, rhs, check_finite=False)
+            for ch, band, Gc in self.blocks:
+                z[ch.points] -= (Gc @ dc[band]).reshape(-1, 3)
             dc = dc.reshape(self.F, 6)
         else:
             dc = np.zeros((0, 6))
