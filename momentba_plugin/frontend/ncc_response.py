@@ -61,6 +61,13 @@ def sample_patches(image: torch.Tensor, points: np.ndarray, radius: int) -> tupl
     return top * (1 - fy) + bottom * fy, torch.from_numpy(inside)
 
 
+def box_sums(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Sums over every k x k window of maps x (N, h, w) -> (N, h-k+1, w-k+1), by an integral image
+    (use float64 input: the corner differences cancel)."""
+    ii = F.pad(x.cumsum(1).cumsum(2), (1, 0, 1, 0))
+    return ii[:, k:, k:] - ii[:, :-k, k:] - ii[:, k:, :-k] + ii[:, :-k, :-k]
+
+
 def ncc_response_maps(ref_image, cur_image, ref_points, centres, patch_radius: int = 4, search_radius: int = 20):
     """NCC response maps of N reference points over search windows of the current image.
 
@@ -107,9 +114,9 @@ def ncc_response_maps(ref_image, cur_image, ref_points, centres, patch_radius: i
     region = region - region.mean((1, 2), keepdim=True)  # conditioning only: NCC ignores offsets
     num = F.conv2d(region[None], tmpl[:, None], groups=n)[0]  # (N, S, S)
     # Denominator: sum over each patch of (I - mean I)^2 = sum I^2 - (sum I)^2 / K^2, by box sums.
-    box_sum = F.avg_pool2d(region[:, None], K, stride=1)[:, 0] * (K * K)
-    box_sq = F.avg_pool2d((region * region)[:, None], K, stride=1)[:, 0] * (K * K)
-    var = (box_sq - box_sum * box_sum / (K * K)).clamp(min=0.0)
+    r64 = region.double()
+    box_sum, box_sq = box_sums(r64, K), box_sums(r64 * r64, K)
+    var = (box_sq - box_sum * box_sum / (K * K)).clamp(min=0.0).float()
     flat = var <= _MIN_ENERGY
     response = num * torch.where(flat, torch.zeros_like(var), var.clamp(min=_MIN_ENERGY).rsqrt())
     response = torch.where(valid, response.clamp(-1.0, 1.0), torch.zeros_like(response))
