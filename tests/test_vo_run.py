@@ -1,0 +1,129 @@
+"""The VO host end to end on a geometric world with exact ground truth: an oracle tracker returns
+each point's true projection plus noise drawn from a known covariance (no images involved), so
+these tests measure the host itself: initialisation, tracking, mapping, recovery, outputs."""
+import json
+
+import numpy as np
+import pytest
+
+from momentba_plugin.errors import DatasetError
+from momentba_plugin.geometry.camera import PinholeCamera
+from momentba_plugin.io.trajectory import read_trajectory
+from momentba_plugin.metrics import align_trajectory, ate, rpe
+from momentba_plugin.vo import VisualOdometry, config_from_dict
+from momentba_plugin.vo.runner import run_sequence
+from momentba_plugin.vo.simulation import GeometricWorld, OracleTracker, geometric_sequence
+
+CFG = {"frontend": {"num_features": 250}}
+
+
+def run_vo(world, covariance="anisotropic", cfg=CFG):
+    seq = geometric_sequence(world)
+    vo = VisualOdometry(seq.camera, config_from_dict(cfg), tracker=OracleTracker(world, covariance))
+    for f in seq:
+        vo.process(f)
+    vo.finish()
+    return seq, vo
+
+
+def path_length(T):
+    return np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1).sum()
+
+
+def test_short_run_tracks_every_frame_with_small_error():
+    world = GeometricWorld(100, seed=0)
+    seq, vo = run_vo(world)
+    ts, T, idx = vo.trajectory
+    assert idx.tolist() == list(range(100))  # initialisation back-fills the frames before it
+    np.testing.assert_array_equal(ts, seq.timestamps)
+    r = rpe(seq.groundtruth[idx], T, delta=1, align="sim3")
+    rot_per_frame = rpe(seq.groundtruth, np.repeat(np.eye(4)[None], 100, 0), align="none")["r_rel"]["mean"]
+    # the camera turns ~0.18 deg/frame; the oracle's noise (up to 1 px at f = 320 px) allows ~0.05 deg
+    assert r["r_rel"]["mean"] < 0.1 < rot_per_frame
+    assert ate(seq.groundtruth[idx], T)["rmse"] < 0.01 * path_length(world.T_wc)
+    assert len(vo.maps) == 1 and vo.counters["keyframes"] >= 5
+
+
+def test_anisotropic_information_beats_constant_weights():
+    # strongly anisotropic noise (eigenvalues 0.01..2 px^2): weighting by the true covariance must
+    # reduce the rotation error clearly on every seed
+    for seed in (0, 1):
+        errs = {}
+        for cov in ("anisotropic", "constant"):
+            world = GeometricWorld(90, seed=seed, eig_small=0.01, eig_large=2.0)
+            seq, vo = run_vo(world, cov)
+            _, T, idx = vo.trajectory
+            assert len(idx) == 90
+            errs[cov] = rpe(seq.groundtruth[idx], T)["r_rel"]["mean"]
+        assert errs["anisotropic"] < 0.9 * errs["constant"], errs
+
+
+def test_blank_frames_are_lost_then_the_trajectory_continues_at_the_same_scale():
+    world = GeometricWorld(110, seed=0)
+    world.blank = {60, 61, 62}
+    seq, vo = run_vo(world)
+    _, T, idx = vo.trajectory
+    assert set(range(110)) - set(idx.tolist()) == {60, 61, 62}
+    assert len(vo.maps) == 2 and vo.counters["losses"] == 1
+    before, after = idx < 60, idx > 62
+    scales = []
+    for part in (before, after):
+        _, _, _, s = align_trajectory(seq.groundtruth[idx[part]], T[part], "sim3")
+        scales.append(s)
+    # the second map's scale comes from the last speed: within 15% of the first map's
+    assert scales[1] / scales[0] == pytest.approx(1.0, rel=0.15)
+    assert ate(seq.groundtruth[idx], T)["rmse"] < 0.02 * path_length(world.T_wc)
+
+
+def test_distorted_camera_measurements_are_undistorted():
+    cam = PinholeCamera(320.0, 320.0, 319.5, 239.5, 640, 480, "radtan", (-0.25, 0.06, 0.0005, -0.0003))
+    world = GeometricWorld(80, seed=2, camera=cam)
+    seq, vo = run_vo(world)
+    _, T, idx = vo.trajectory
+    assert len(idx) == 80
+    assert rpe(seq.groundtruth[idx], T)["r_rel"]["mean"] < 0.12
+
+
+def test_stationary_camera_never_initialises():
+    world = GeometricWorld(40, seed=0)
+    world.T_wc[:] = world.T_wc[0]
+    _, vo = run_vo(world)
+    assert len(vo.frame_indices) == 0 and vo.maps == [] and vo.counters["init_attempts"] > 30
+
+
+def test_runner_outputs_are_consistent(tmp_path):
+    world = GeometricWorld(70, seed=1)
+    seq = geometric_sequence(world)
+    base = seq.loader
+
+    def flaky(i):
+        if i == 30:
+            raise DatasetError("frame 30: unreadable image (test)")
+        return base(i)
+
+    seq.loader = flaky
+    cfg = config_from_dict({**CFG, "output": {"json_every": 10}})
+    summary = run_sequence(seq, tmp_path, cfg, quiet=True, tracker=OracleTracker(world))
+    t, T = read_trajectory(tmp_path / "trajectory.txt")
+    data = json.loads((tmp_path / "run.json").read_text())
+    assert data == json.loads(json.dumps(summary, default=float))
+    assert data["status"] == "finished" and data["frames_total"] == 70
+    assert data["skipped_frame_indices"] == [30]
+    idx = np.array(data["frame_indices"])
+    assert len(idx) == len(T) == data["frames_tracked"] and 30 not in idx
+    np.testing.assert_allclose(t, seq.timestamps[idx], atol=1e-9)
+    assert data["frames_tracked"] + data["frames_lost"] + 1 == 70
+    # the written poses are the VO's: compare with ground truth after Sim(3) alignment
+    assert rpe(seq.groundtruth[idx], T)["r_rel"]["mean"] < 0.15
+    tk, Tk = read_trajectory(tmp_path / "keyframes.txt")
+    assert len(Tk) == data["keyframes"] >= 3 and np.all(np.diff(tk) > 0)
+    for key in ("fps", "real_time_factor", "timings_ms_per_frame", "versions", "covariance", "lost_frame_indices"):
+        assert key in data
+    assert data["covariance"]["measurements"] > 0
+
+
+def test_max_frames_limits_the_run(tmp_path):
+    world = GeometricWorld(60, seed=0)
+    summary = run_sequence(geometric_sequence(world), tmp_path, config_from_dict(CFG), max_frames=25, quiet=True,
+                           tracker=OracleTracker(world))
+    assert summary["frames_total"] == 25 and max(summary["frame_indices"]) <= 24
