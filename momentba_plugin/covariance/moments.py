@@ -43,7 +43,7 @@ class MomentResult:
 
 def masked_response(response: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
     """The response with cells outside `valid` set to -inf (probability 0, never the argmax)."""
-    return response if valid is None else response.masked_fill(~valid, float("-inf"))
+    return response if valid is None else torch.where(valid, response, float("-inf"))
 
 
 def moment_covariance(
@@ -141,7 +141,7 @@ def window_moments(
 
     Z = M[:, 0, 0]
     underflow = ~(torch.isfinite(Z) & (Z > torch.finfo(dtype).tiny)) & ~bad
-    count = (valid.flatten(1).sum(1).to(dtype) if valid is not None else torch.full_like(Z, H * W))
+    count = (torch.count_nonzero(valid.view(N, -1), dim=1).to(dtype) if valid is not None else torch.full_like(Z, H * W))
     e_top = torch.exp(top - shift)  # E at the maximum cell
     flat = (M[:, 3, 3] >= count * e_top * (1.0 - FLAT_TOL)) & ~bad
     broken = bad | underflow  # no distribution at all
