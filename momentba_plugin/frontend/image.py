@@ -48,7 +48,7 @@ def _as_float(img: np.ndarray, name: str) -> np.ndarray:
         return img.astype(np.float32)
     if np.issubdtype(img.dtype, np.floating):
         out = img.astype(np.float32, copy=False)
-        if out.size and np.nanmax(out) > 1.0:
+        if out.size and np.isfinite(out).any() and np.nanmax(out) > 1.0:
             out = out * (1.0 / 255.0)
         return out
     raise ConfigError(f"{name}: unsupported dtype {img.dtype} (expected uint8, uint16, bool or float)")

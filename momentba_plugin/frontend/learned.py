@@ -86,5 +86,9 @@ class LearnedSimilarity:
         return torch.from_numpy(np.ascontiguousarray(resp, dtype=np.float32)), torch.from_numpy(win.valid)
 
     def detection_score(self, prepared, texture):
-        """(sigmoid score-head map at 1/2 resolution, stride 2); `texture` is unused here."""
-        return prepared[0].score, STRIDE
+        """(score map at 1/2 resolution, stride 2): the score head's reliability (sigmoid) times the
+        Shi-Tomasi `texture` at the same cells, i.e. corners the network expects to match well. (The
+        score head alone also ranks long edges high, which track well along one axis only.)"""
+        score = prepared[0].score
+        t = texture[::STRIDE, ::STRIDE][: score.shape[0], : score.shape[1]]
+        return score[: t.shape[0], : t.shape[1]] * t, STRIDE

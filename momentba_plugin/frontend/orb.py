@@ -91,7 +91,7 @@ class OrbFrontend:
             desc[found] = f.desc[idx[found]]
         missing = np.flatnonzero(~found)
         if missing.size:
-            pts = cv2.KeyPoint_convert(kps[missing].astype(np.float32).reshape(-1, 1, 2), size=31.0)
+            pts = cv2.KeyPoint_convert(kps[missing].astype(np.float32), 31.0)
             got, d = self.orb.compute(f.grey, pts)
             if d is not None and len(got):
                 back = cKDTree(kps[missing]).query(cv2.KeyPoint_convert(got), k=1)[1]

@@ -8,9 +8,10 @@ Tracking, per keypoint: start at `predicted` (or the keypoint itself); on each c
 (coarsest first) search a (2*coarse_radius+1)^2 window and move the centre to the sub-pixel peak;
 at full resolution compute the final (2*search_radius+1)^2 map (41x41 by default), which gives the
 match mu, the score (peak value) and the covariance (`momentba_plugin.covariance`, cells cut by the
-image border masked). A track is valid when its peak >= min_score, its map is informative and its
-peak is not on the map edge, and the reverse search (current -> reference, a (2*fb_radius+1)^2 window
-around the reference keypoint) comes back within fb_threshold px.
+image border masked). A track is valid when its reference patch is not blank, its peak >=
+min_score, its map is informative, its peak is not on the map edge, and the reverse search
+(current -> reference, a (2*fb_radius+1)^2 window where the coarse-to-fine displacement points
+back to) comes back within fb_threshold px.
 
 Per-image work (pyramid, network) is cached: `prepare(image)` returns a handle that `track` and
 `detect` accept in place of the array; plain arrays are also remembered in a small LRU keyed by
@@ -21,6 +22,7 @@ modify an array in place after passing it (or pass a fresh `prepare` handle).
 from __future__ import annotations
 
 import logging
+import time
 from collections import OrderedDict
 from dataclasses import dataclass, fields
 
@@ -44,8 +46,11 @@ class TrackerOptions:
 
     search_radius: final map half-size, px (20 -> 41x41). coarse_radius: half-size on coarser levels,
     in that level's px. levels: pyramid levels including full resolution (3: searches reach about
-    +-(4+2)*coarse_radius + search_radius = +-92 px). fb_radius / fb_threshold: reverse-check window
-    half-size and tolerance, px (fb_threshold <= 0 disables the check). min_score: peak similarity of
+    +-(4+2)*coarse_radius + search_radius = +-92 px). coarse_margin: a coarse level moves the centre
+    only when its peak beats the response at the current centre by this much (a small motion is not
+    thrown onto a repeated pattern far away). fb_radius / fb_threshold: reverse-check window
+    half-size (None: search_radius; 8 is as selective, as a wrong forward match moves the reverse
+    window away from the keypoint, and 6x cheaper) and tolerance, px (fb_threshold <= 0 disables the check). min_score: peak similarity of
     a valid track (None: the kind's default). tau: softmax temperature (None: the kind's calibrated
     value). sigma_w, eig_min, eig_max: covariance window (px) and eigenvalue clamp (px^2).
     patch_radius: NCC patch half-size. weights: folder with trained weights (None: the shipped ones).
@@ -57,7 +62,8 @@ class TrackerOptions:
     search_radius: int = 20
     coarse_radius: int = 12
     levels: int = 3
-    fb_radius: int = 6
+    coarse_margin: float = 0.1
+    fb_radius: int | None = 8
     fb_threshold: float = 1.0
     min_score: float | None = None
     tau: float | None = None
@@ -75,6 +81,8 @@ class TrackerOptions:
     def __post_init__(self):
         for name in ("search_radius", "coarse_radius", "levels", "fb_radius", "patch_radius", "threads", "cache_size"):
             value = getattr(self, name)
+            if name == "fb_radius" and value is None:
+                continue
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ConfigError(f"SimilarityTracker option {name}: expected an integer >= 1, got {value!r}")
 
@@ -114,6 +122,9 @@ class SimilarityTracker:
         self.detector_options = DetectorOptions(num_features=num_features, nms_radius=opt.nms_radius,
                                                 border=opt.border)
         self._cache: OrderedDict = OrderedDict()
+        #: seconds spent per stage by the last `track` call: prepare (pyramid + network of uncached
+        #: images), coarse (coarse-level searches), correlation (final maps), covariance, fb (reverse check)
+        self.last_timings: dict = {}
 
     # --- per-image work -------------------------------------------------------------------------
     def prepare(self, image, name: str = "image") -> PreparedImage:
@@ -149,8 +160,17 @@ class SimilarityTracker:
     def track(self, ref_image, cur_image, ref_kps, predicted=None) -> TrackResult:
         """Track ref_kps (N, 2) px from ref_image into cur_image; predicted: optional (N, 2) search centres."""
         opt = self.options
+        clock = [time.perf_counter()]
+        timings = self.last_timings = {}
+
+        def lap(stage):
+            now = time.perf_counter()
+            timings[stage] = timings.get(stage, 0.0) + now - clock[0]
+            clock[0] = now
+
         ref = self.prepare(ref_image, "ref_image")
         cur = self.prepare(cur_image, "cur_image")
+        lap("prepare")
         kps = _points("ref_kps", ref_kps)
         centres = kps.copy() if predicted is None else _points("predicted", predicted, len(kps))
         size = 2 * opt.search_radius + 1
@@ -159,43 +179,77 @@ class SimilarityTracker:
         levels = min(self.backend.num_levels(ref.features), self.backend.num_levels(cur.features))
         for level in range(levels - 1, 0, -1):
             centres = self._refine_centres(ref, cur, level, kps, centres)
-
+        lap("coarse")
         resp, valid = self.backend.responses(ref.features, cur.features, 0, kps, centres, opt.search_radius)
+        lap("correlation")
         cov = self.covariance.from_response(resp, valid)
+        lap("covariance")
         origin = np.rint(centres).astype(np.int64)
         matched = origin + cov.mu.double().numpy() - opt.search_radius
         score = cov.peak.numpy().astype(np.float32)
         flags = cov.flags.numpy().astype(np.int32)
-        fb_error = self._forward_backward(ref, cur, kps, matched)
+        fb_error = self._forward_backward(ref, cur, kps, matched, centres)
+        lap("fb")
         H, W = cur.grey.shape
         ok = ((flags & int(CovFlag.UNINFORMATIVE | CovFlag.BORDER_PEAK)) == 0) & (score >= self.min_score)
         ok &= (matched[:, 0] >= 0) & (matched[:, 0] <= W - 1) & (matched[:, 1] >= 0) & (matched[:, 1] <= H - 1)
         if opt.fb_threshold > 0:
             ok &= fb_error <= opt.fb_threshold
+        ok &= _patch_std(ref.grey, kps, opt.patch_radius) > _MIN_PATCH_STD
         score = np.nan_to_num(score, nan=-1.0, posinf=-1.0, neginf=-1.0)
         response = torch.where(valid, resp, torch.zeros_like(resp)).numpy()
         return TrackResult(matched, ok, cov.Sigma.double().numpy(), response, score, origin, flags, fb_error)
 
     def _refine_centres(self, ref, cur, level, kps, centres):
-        """One coarse level: search around centres/2^l, return the new full-resolution centres."""
+        """One coarse level: search around centres/2^l; return the new full-resolution centres (the old
+        ones where the peak does not beat the centre's response by coarse_margin).
+
+        Only the displacement matters here, so a keypoint too close to the border for a patch at this
+        level is represented by the nearest point that is far enough inside (same displacement)."""
         s = 2.0 ** level
         R = self.options.coarse_radius
-        resp, valid = self.backend.responses(ref.features, cur.features, level, kps / s, centres / s, R)
+        q = kps / s
+        h, w = ref.grey.shape[0] / s, ref.grey.shape[1] / s
+        m = self.options.patch_radius + 1
+        q_in = np.clip(q, m, np.maximum([w - 1 - m, h - 1 - m], m))
+        start = centres / s + (q_in - q)
+        resp, valid = self.backend.responses(ref.features, cur.features, level, q_in, start, R)
         mu, peak, _ = subpixel_peak(torch.where(valid, resp, torch.full_like(resp, -torch.inf)), valid)
-        found = (np.rint(centres / s) + mu.double().numpy() - R) * s
-        usable = valid.flatten(1).any(1).numpy() & np.isfinite(found).all(1)
+        found = (np.rint(start) + mu.double().numpy() - R - (q_in - q)) * s
+        at_centre = torch.where(valid[:, R, R], resp[:, R, R], torch.full_like(peak, -torch.inf))
+        better = (peak - at_centre > self.options.coarse_margin).numpy()
+        usable = better & valid.flatten(1).any(1).numpy() & np.isfinite(found).all(1)
         return np.where(usable[:, None], found, centres)
 
-    def _forward_backward(self, ref, cur, kps, matched):
-        """Distance (N,) px between each keypoint and the reverse match of its forward match."""
-        R = self.options.fb_radius
+    def _forward_backward(self, ref, cur, kps, matched, centres):
+        """Distance (N,) px between each keypoint and the reverse match of its forward match.
+
+        The reverse search is a window of (2*fb_radius+1)^2 cells centred where the coarse-to-fine
+        displacement points back to (matched - (centres - kps)), so it is a mutual-best check: a
+        wrong forward match moves that window off the keypoint. (A window centred on the keypoint
+        would pass almost any forward peak: NCC and descriptor correlation are symmetric.)"""
+        R = self.options.search_radius if self.options.fb_radius is None else self.options.fb_radius
         if self.options.fb_threshold <= 0:
             return np.full(len(kps), np.inf)
-        resp, valid = self.backend.responses(cur.features, ref.features, 0, matched, kps, R)
+        start = matched - (centres - kps)
+        resp, valid = self.backend.responses(cur.features, ref.features, 0, matched, start, R)
         mu, _, _ = subpixel_peak(torch.where(valid, resp, torch.full_like(resp, -torch.inf)), valid)
-        back = np.rint(kps) + mu.double().numpy() - R
+        back = np.rint(start) + mu.double().numpy() - R
         err = np.linalg.norm(back - kps, axis=1)
         return np.where(np.isfinite(err) & valid.flatten(1).any(1).numpy(), err, np.inf)
+
+#: grey-level std (image in [0, 1]) below which a reference patch counts as blank (untrackable)
+_MIN_PATCH_STD = 2e-3
+
+
+def _patch_std(grey, pts, radius) -> np.ndarray:
+    """Std (N,) of the (2r+1)^2 grey patch at the rounded points (clamped at the border)."""
+    H, W = grey.shape
+    k = np.arange(-radius, radius + 1)
+    c = np.rint(pts).astype(np.int64)
+    rows = np.clip(c[:, 1:2] + k, 0, H - 1)[:, :, None]
+    cols = np.clip(c[:, 0:1] + k, 0, W - 1)[:, None, :]
+    return grey[rows, cols].reshape(len(pts), -1).std(axis=1)
 
 
 def _points(name, pts, n=None) -> np.ndarray:

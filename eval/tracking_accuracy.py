@@ -1,0 +1,173 @@
+"""Tracking accuracy of the front-ends against exact ground truth; prints Markdown tables.
+
+    .venv/bin/python eval/tracking_accuracy.py [--data ../shared/data] [--pairs 20] [--out FILE.md]
+
+Datasets: the TartanAir hospital clip (consecutive frames; truth from depth + poses through
+geometry.correspondence.true_correspondences, occlusions removed with the second depth map),
+HPatches v_graffiti (image 1 -> k with the homography H_1_k), and synthetic renders
+(consecutive frames of momentba_plugin.synth scenes, truth from their depth + poses).
+Trackers: learned, ncc (SimilarityTracker), OpenCV pyramidal LK, ORB matching; each with its own
+detector, 1000 features (a second TartanAir table gives all but ORB the same Shi-Tomasi keypoints).
+
+Columns: tracks = valid tracks per pair; valid = valid / attempted (keypoints with a visible true
+match); <=1/3/5 px = fraction of valid tracks within that error; median = median error of valid
+tracks (px); NEES = mean e^T Sigma^-1 e of valid tracks with error <= 3 px (2 if calibrated) and
+NEES med = median over all valid tracks.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from momentba_plugin.frontend import make_frontend
+from momentba_plugin.geometry.correspondence import true_correspondences
+
+TRACKERS = ("learned", "ncc", "lk", "orb")
+
+
+def pair_stats(res, truth, visible):
+    """Per-pair sums for one tracker: attempted, valid, errors and NEES of valid tracks."""
+    ok = res.valid & visible
+    e_vec = res.kps[ok] - truth[ok]
+    err = np.linalg.norm(e_vec, axis=1)
+    nees = np.einsum("ni,nij,nj->n", e_vec, np.linalg.inv(res.cov[ok]), e_vec)
+    return {"attempted": int(visible.sum()), "valid": int(ok.sum()), "err": err, "nees": nees}
+
+
+def summarise(name, stats, n_pairs):
+    err = np.concatenate([s["err"] for s in stats]) if stats else np.zeros(0)
+    nees = np.concatenate([s["nees"] for s in stats]) if stats else np.zeros(0)
+    attempted = sum(s["attempted"] for s in stats)
+    valid = sum(s["valid"] for s in stats)
+    inl = err <= 3.0
+    f = (lambda x: f"{x:.2f}") if len(err) else (lambda x: "-")
+    return (f"| {name} | {valid / max(n_pairs, 1):.0f} | {valid / max(attempted, 1):.2f} | "
+            f"{f(np.mean(err <= 1))} | {f(np.mean(err <= 3))} | {f(np.mean(err <= 5))} | "
+            f"{f(np.median(err)) if len(err) else '-'} | {f(np.mean(nees[inl])) if inl.any() else '-'} | "
+            f"{f(np.median(nees)) if len(nees) else '-'} |")
+
+
+HEADER = ("| tracker | tracks | valid | <=1 px | <=3 px | <=5 px | median px | NEES | NEES med |\n"
+          "| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+
+
+def evaluate(pairs, trackers, truth_fn, common_detector=None, progress=True, label=""):
+    """pairs: list of (image_a, image_b, context); truth_fn(kps, context) -> (uv_b, visible)."""
+    rows, timing = [], {}
+    for name, tracker in trackers.items():
+        stats, t = [], 0.0
+        for a, b, ctx in tqdm(pairs, desc=f"{label} {name}", disable=not progress, leave=False):
+            kps = (common_detector or tracker).detect(a)
+            truth, visible = truth_fn(kps, ctx)
+            t0 = time.perf_counter()
+            res = tracker.track(a, b, kps)
+            t += time.perf_counter() - t0
+            stats.append(pair_stats(res, np.nan_to_num(truth), visible))
+        rows.append(summarise(name, stats, len(pairs)))
+        timing[name] = t / max(len(pairs), 1)
+    return "\n".join([HEADER] + rows), timing
+
+
+def tartanair_pairs(root, n_pairs):
+    from momentba_plugin.io import load_sequence
+    seq = load_sequence(str(root))
+    idx = np.unique(np.linspace(0, len(seq) - 2, n_pairs).astype(int))
+    pairs = []
+    for i in idx:
+        fa, fb = seq[i], seq[i + 1]
+        pairs.append((fa.image, fb.image, (fa.depth, fb.depth, seq.groundtruth[i], seq.groundtruth[i + 1], seq.camera)))
+    return pairs
+
+
+def depth_truth(kps, ctx):
+    depth_a, depth_b, T_a, T_b, camera = ctx
+    uv_b, visible = true_correspondences(kps, depth_a, T_a, T_b, camera, depth_b)
+    h, w = depth_a.shape
+    inside = visible & (uv_b[:, 0] >= 0) & (uv_b[:, 0] <= w - 1) & (uv_b[:, 1] >= 0) & (uv_b[:, 1] <= h - 1)
+    return uv_b, inside
+
+
+def hpatches_pairs(root):
+    img1 = cv2.imread(str(root / "1.ppm"))
+    pairs = []
+    for k in range(2, 7):
+        H = np.loadtxt(root / f"H_1_{k}")
+        pairs.append((img1, cv2.imread(str(root / f"{k}.ppm")), H))
+    return pairs
+
+
+def homography_truth(kps, H):
+    ph = np.c_[kps, np.ones(len(kps))] @ H.T
+    uv = ph[:, :2] / ph[:, 2:3]
+    return uv, (uv[:, 0] >= 0) & (uv[:, 0] <= 799) & (uv[:, 1] >= 0) & (uv[:, 1] <= 639)
+
+
+def synthetic_pairs(scenes, frames):
+    from momentba_plugin.synth import render_sequence
+    pairs = []
+    for name in scenes:
+        seq = render_sequence(name, frames, seed=123)
+        views = [seq.render(i) for i in range(frames)]
+        for i in range(frames - 1):
+            pairs.append((views[i].image, views[i + 1].image,
+                          (views[i].depth, views[i + 1].depth, seq.T_wc[i], seq.T_wc[i + 1], seq.camera)))
+    return pairs
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", default=str(Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
+    p.add_argument("--pairs", type=int, default=20, help="TartanAir consecutive pairs (spread over the clip)")
+    p.add_argument("--features", type=int, default=1000)
+    p.add_argument("--trackers", default=",".join(TRACKERS))
+    p.add_argument("--scenes", default="room,hospital", help="synthetic scenes ('' to skip)")
+    p.add_argument("--frames", type=int, default=3, help="frames rendered per synthetic scene")
+    p.add_argument("--weights", default=None, help="learned weights folder (default: the shipped ones)")
+    p.add_argument("--out", default=None, help="also write the tables to this Markdown file")
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+    data = Path(args.data)
+    progress = not args.quiet and sys.stderr.isatty()
+    names = [t for t in args.trackers.split(",") if t]
+    opts = {"learned": {"weights": args.weights} if args.weights else {}}
+    trackers = {n: make_frontend(n, args.features, **opts.get(n, {})) for n in names}
+    out = ["# Tracking accuracy", "", f"command: `{' '.join(['python eval/tracking_accuracy.py'] + (argv or sys.argv[1:]))}`", ""]
+
+    def section(title, pairs, truth_fn, **kw):
+        table, timing = evaluate(pairs, trackers, truth_fn, progress=progress, label=title, **kw)
+        out.extend([f"## {title} ({len(pairs)} pairs)", "", table, "",
+                    "track time per pair (s): " + ", ".join(f"{k} {v:.3f}" for k, v in timing.items()), ""])
+        print("\n".join(out[-5:]), flush=True)
+
+    ta = data / "tartanair_hospital_P000"
+    if ta.exists():
+        pairs = tartanair_pairs(ta, args.pairs)
+        section("TartanAir hospital P000, consecutive frames, own detectors", pairs, depth_truth)
+        common = {k: v for k, v in trackers.items() if k != "orb"}
+        if common:
+            saved = dict(trackers)
+            trackers.clear()
+            trackers.update(common)
+            section("TartanAir hospital P000, consecutive frames, same Shi-Tomasi keypoints", pairs, depth_truth,
+                    common_detector=make_frontend("ncc", args.features))
+            trackers.clear()
+            trackers.update(saved)
+    hp = data / "hpatches_v_graffiti"
+    if hp.exists():
+        section("HPatches v_graffiti, image 1 -> k (k = 2..6)", hpatches_pairs(hp), homography_truth)
+    scenes = [s for s in args.scenes.split(",") if s]
+    if scenes:
+        section(f"Synthetic ({', '.join(scenes)}), consecutive frames", synthetic_pairs(scenes, args.frames), depth_truth)
+    if args.out:
+        Path(args.out).write_text("\n".join(out) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

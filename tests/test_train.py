@@ -1,0 +1,139 @@
+"""Descriptor training: exact pair geometry, reproducibility from a seed, resume, the CLI short mode."""
+import numpy as np
+import pytest
+import torch
+
+from momentba_plugin.errors import ConfigError
+from momentba_plugin.frontend.image import to_grey_float32
+from momentba_plugin.train.descriptors import TrainConfig, _bilinear_target, make_batch, pair_source, train
+from momentba_plugin.train.pairs import homography_pair, random_homography, apply_homography
+from momentba_plugin.train.procedural import procedural_image
+
+TINY = dict(steps=4, batch=2, points=16, crop=(64, 96), render_fraction=0.0, checkpoint_every=2, log_every=2,
+            network={"c1": 4, "c2": 8, "c4": 8, "desc_dim": 8})
+
+
+def test_homography_pair_points_show_the_same_content():
+    """Patches at points_a in A and at points_b in B agree (NCC), far better than at shuffled points."""
+    import cv2
+    rng = np.random.default_rng(0)
+    pair = homography_pair(rng, procedural_image(rng, 224, 288), (160, 224), 64, border=12)
+    inside = ((pair.points_b > 12) & (pair.points_b < [211, 147])).all(1)
+    pa, pb = pair.points_a[inside], pair.points_b[inside]
+
+    def patches(img, pts):
+        return np.stack([cv2.getRectSubPix(img, (9, 9), (float(x), float(y))).ravel() for x, y in pts])
+
+    A, B = patches(pair.image_a, pa), patches(pair.image_b, pb)
+
+    def ncc(x, y):
+        x = x - x.mean(1, keepdims=True)
+        y = y - y.mean(1, keepdims=True)
+        return (x * y).sum(1) / np.sqrt((x * x).sum(1) * (y * y).sum(1) + 1e-12)
+
+    textured = A.std(1) > 0.02
+    assert textured.sum() > 10
+    right = np.median(ncc(A, B)[textured])
+    wrong = np.median(ncc(A, np.roll(B, 7, axis=0))[textured])
+    assert right > 0.8 and wrong < 0.4
+
+
+def test_random_homography_maps_corners_consistently_with_cv2():
+    import cv2
+    H = random_homography(np.random.default_rng(1), 100, 150)
+    pts = np.array([[0.0, 0.0], [149.0, 0.0], [30.5, 70.25]])
+    np.testing.assert_allclose(apply_homography(H, pts), cv2.perspectiveTransform(pts[None], H)[0], atol=1e-9)
+
+
+def test_bilinear_target_is_a_distribution_centred_on_the_truth():
+    t = np.array([[3.25, 4.5], [0.0, 0.0], [9.9, 1.1]])
+    tg = _bilinear_target(t, 11)
+    np.testing.assert_allclose(tg.sum((1, 2)), 1.0, atol=1e-6)
+    ys, xs = np.mgrid[0:11, 0:11]
+    np.testing.assert_allclose(np.c_[(tg * xs).sum((1, 2)), (tg * ys).sum((1, 2))], t, atol=1e-5)
+
+
+def test_batches_depend_only_on_seed_and_step():
+    cfg = TrainConfig.from_dict(dict(TINY))
+    draw = pair_source(cfg)
+    (p1, o1), (p2, o2) = make_batch(cfg, 3, draw), make_batch(cfg, 3, draw)
+    np.testing.assert_array_equal(p1[0].image_b, p2[0].image_b)
+    np.testing.assert_array_equal(o1, o2)
+    p3, _ = make_batch(cfg, 4, draw)
+    assert not np.array_equal(p1[0].image_a, p3[0].image_a)
+
+
+def test_training_is_reproducible_and_resume_matches_an_uninterrupted_run(tmp_path):
+    cfg = TrainConfig.from_dict(dict(TINY))
+    straight = train(cfg, tmp_path / "a", progress=False)
+    again = train(cfg, tmp_path / "b", progress=False)
+    half = TrainConfig.from_dict({**TINY, "steps": 4})
+    # interrupt after the step-2 checkpoint by training a copy whose loop we stop early
+    from momentba_plugin.train import descriptors as d
+    calls = {"n": 0}
+    real = d.batch_loss
+
+    def stop_after_two(*a, **k):
+        calls["n"] += 1
+        if calls["n"] > 2:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    d.batch_loss = stop_after_two
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train(half, tmp_path / "c", progress=False)
+    finally:
+        d.batch_loss = real
+    resumed = train(half, tmp_path / "c", resume=True, progress=False)
+    for (k, v), (_, w), (_, r) in zip(straight.state_dict().items(), again.state_dict().items(),
+                                      resumed.state_dict().items()):
+        torch.testing.assert_close(v, w, msg=f"seeded runs differ in {k}")
+        torch.testing.assert_close(v, r, msg=f"resumed run differs in {k}")
+    assert (tmp_path / "a" / "descriptor_net.pt").exists() and (tmp_path / "a" / "training_log.txt").exists()
+
+
+def test_resume_with_another_config_and_unknown_keys_are_errors(tmp_path):
+    train(TrainConfig.from_dict(dict(TINY)), tmp_path, progress=False)
+    with pytest.raises(ConfigError, match="different config"):
+        train(TrainConfig.from_dict({**TINY, "lr": 1e-4}), tmp_path, resume=True, progress=False)
+    with pytest.raises(ConfigError, match="unknown keys"):
+        TrainConfig.from_dict({"stepz": 3})
+
+
+def test_training_lowers_the_loss_on_a_fixed_batch():
+    from momentba_plugin.train.descriptors import Trainee, batch_loss
+    torch.manual_seed(0)
+    cfg = TrainConfig.from_dict({**TINY, "batch": 2, "points": 32})
+    model = Trainee(cfg)
+    pairs, offsets = make_batch(cfg, 0, pair_source(cfg))
+    opt = torch.optim.Adam(model.parameters(), 3e-3)
+    first = None
+    for _ in range(40):
+        loss, stats = batch_loss(model, cfg, pairs, offsets)
+        first = stats["ce"] if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert stats["ce"] < 0.7 * first
+
+
+@pytest.mark.slow
+def test_cli_short_mode_reproduces_a_working_model(tmp_path):
+    """`momentba train descriptors --short` from scratch: weights + config + log, a calibrated tau,
+    and a network that tracks a known shift better than chance."""
+    from momentba_plugin.cli import main
+    from momentba_plugin.frontend import SimilarityTracker
+    import yaml
+    assert main(["train", "descriptors", "--out", str(tmp_path), "--short", "--quiet"]) == 0
+    meta = yaml.safe_load((tmp_path / "descriptor_net.yaml").read_text())
+    assert 0.002 <= meta["tau"] <= 0.5 and "calibration" in meta
+    rng = np.random.default_rng(2)
+    big = procedural_image(rng, 300, 380)
+    a, b = big[20:260, 20:340], big[25:265, 28:348]  # B(x) = A(x + (8, 5))  ->  match = x - (8, 5)
+    t = SimilarityTracker("learned", weights=str(tmp_path), min_score=0.0, fb_threshold=0)
+    kps = t.detect(to_grey_float32(a))
+    kps = kps[(kps[:, 0] > 20) & (kps[:, 1] > 20)]
+    res = t.track(a, b, kps)
+    err = np.linalg.norm(res.kps - (kps - [8, 5]), axis=1)
+    assert np.mean(err <= 3.0) > 0.5
