@@ -257,7 +257,7 @@ def run(args) -> int:
         print(json.dumps(table, indent=2))
         return 0
     print(f"{seq.name}: {len(matches)} matches over {args.max_frames - 1} pairs; {model.kind}, tau={model.tau:g}, "
-          f"sigma_w={model.sigma_w:g} px (detector: goodFeaturesToTrack, a stand-in until the tracker exists)")
+          f"sigma_w={model.sigma_w:g} px (detector: goodFeaturesToTrack + gradient-energy maxima, a stand-in until the tracker exists)")
     print(f"{'class':<11} {'count':>6}  " + "  ".join(f"{s + ' median [q1, q3]':>28}" for s in STATISTICS))
     for name, row in table.items():
         cells = [f"{row[s]['median']:9.3g} [{row[s]['q1']:8.3g}, {row[s]['q3']:8.3g}]" if row["count"] else f"{'-':>28}"
