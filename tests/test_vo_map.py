@@ -100,3 +100,13 @@ def test_missing_config_file(tmp_path):
 def test_with_frontend_override():
     cfg = config_from_dict({"frontend": {"kind": "orb"}}).with_frontend(None, "constant")
     assert cfg.frontend.kind == "orb" and cfg.frontend.covariance == "constant"
+
+
+def test_shipped_eval_configs_load():
+    from pathlib import Path
+
+    configs = sorted((Path(__file__).resolve().parents[1] / "eval" / "configs").glob("*.yaml"))
+    assert configs
+    for p in configs:
+        load_config(p)
+    assert load_config(configs[[p.name for p in configs].index("default.yaml")]) == VOConfig()

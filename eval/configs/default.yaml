@@ -1,0 +1,43 @@
+# Every VO setting with its default (momentba run --config eval/configs/default.yaml).
+# Sections and keys as momentba_plugin/vo/config.py documents them; unknown keys are an error.
+frontend:
+  kind: ncc
+  covariance: anisotropic
+  num_features: 1000
+  min_distance_px: 10.0
+  options: {}
+initializer:
+  min_matches: 80
+  ransac_iterations: 200
+  ransac_seed: 0
+  homography_ratio: 0.45
+  chi2_2dof: 5.991
+  chi2_1dof: 3.841
+  min_parallax_deg: 1.0
+  parallax_rank: 50
+  min_triangulated: 50
+  min_good_fraction: 0.9
+  max_frames: 40
+  min_track_fraction: 0.25
+tracking:
+  min_inliers: 25
+  huber: 5.991
+  pose_rounds: 4
+  pose_iterations: 10
+  border_px: 4.0
+  drop_chi2: 25.0
+mapping:
+  window: 10
+  ba_iterations: 15
+  huber: 5.991
+  min_fixed_keyframes: 2
+  keyframe_min_frames: 1
+  keyframe_max_frames: 10
+  keyframe_tracked_ratio: 0.9
+  keyframe_min_tracks: 150
+  keyframe_baseline_ratio: 0.08
+  new_point_min_parallax_deg: 1.0
+  cull_found_ratio: 0.25
+  max_keyframes: 30
+output:
+  json_every: 100
