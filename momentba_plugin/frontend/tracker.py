@@ -54,9 +54,10 @@ class TrackerOptions:
     a valid track (None: the kind's default). tau: softmax temperature (None: the kind's calibrated
     value). sigma_w, eig_min, eig_max: covariance window (px) and eigenvalue clamp (px^2).
     patch_radius: NCC patch half-size. weights: folder with trained weights (None: the shipped ones).
-    threads: torch threads. cache_size: prepared images kept. nms_radius, border, min_texture:
-    detector NMS radius (score-map cells), border margin (px), and the Shi-Tomasi level below which
-    no keypoint is placed (a blank image gives none).
+    threads: torch threads. cache_size: prepared images kept. nms_radius, border, rel_threshold,
+    min_texture: detector NMS radius (score-map cells), border margin (px), minimum score as a
+    fraction of the image's best, and the Shi-Tomasi level below which no keypoint is placed (a
+    blank image gives none).
     """
 
     search_radius: int = 20
@@ -76,6 +77,7 @@ class TrackerOptions:
     cache_size: int = 4
     nms_radius: int = 2
     border: int = 8
+    rel_threshold: float = 0.002  # 0.01 keeps ~40% fewer tracks on the TartanAir hospital clip
     min_texture: float = 1e-4
 
     def __post_init__(self):
@@ -120,7 +122,7 @@ class SimilarityTracker:
         self.covariance = make_covariance(covariance, tau=self.tau, sigma_w=opt.sigma_w,
                                           eig_min=opt.eig_min, eig_max=opt.eig_max)
         self.detector_options = DetectorOptions(num_features=num_features, nms_radius=opt.nms_radius,
-                                                border=opt.border)
+                                                border=opt.border, rel_threshold=opt.rel_threshold)
         self._cache: OrderedDict = OrderedDict()
         #: seconds spent per stage by the last `track` call: prepare (pyramid + network of uncached
         #: images), coarse (coarse-level searches), correlation (final maps), covariance, fb (reverse check)
