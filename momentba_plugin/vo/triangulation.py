@@ -15,7 +15,7 @@ def normalised(uv: np.ndarray, K) -> np.ndarray:
 
 
 def triangulate(T_cw_1: np.ndarray, T_cw_2: np.ndarray, uv1: np.ndarray, uv2: np.ndarray, K) -> np.ndarray:
-    """World points (N, 3) from two views by the linear (DLT) method, solved per point by SVD.
+    """World points (N, 3) from two views by the linear (DLT) method, solved per point.
 
     T_cw_1, T_cw_2: one pose (4, 4) each, or one per point (N, 4, 4). Rows of the 4x4 system are
     x P_3 - P_1 and y P_3 - P_2 for each view in normalised coordinates. Points whose homogeneous
@@ -27,10 +27,11 @@ def triangulate(T_cw_1: np.ndarray, T_cw_2: np.ndarray, uv1: np.ndarray, uv2: np
     P2 = np.broadcast_to(np.asarray(T_cw_2)[..., :3, :], (n, 3, 4))
     A = np.stack([x1[:, :1] * P1[:, 2] - P1[:, 0], x1[:, 1:] * P1[:, 2] - P1[:, 1],
                   x2[:, :1] * P2[:, 2] - P2[:, 0], x2[:, 1:] * P2[:, 2] - P2[:, 1]], axis=1)
-    # scale rows so the SVD sees comparable magnitudes
+    # rows scaled to unit length; the solution is the eigenvector of A^T A with the smallest
+    # eigenvalue (the last right singular vector of A; eigh on 4x4 is cheaper than an SVD)
     A = A / np.linalg.norm(A, axis=2, keepdims=True)
-    _, _, Vt = np.linalg.svd(A)
-    X = Vt[:, -1]
+    _, V = np.linalg.eigh(A.transpose(0, 2, 1) @ A)
+    X = V[:, :, 0]
     w = X[:, 3:]
     with np.errstate(divide="ignore", invalid="ignore"):
         P = X[:, :3] / w
@@ -54,7 +55,7 @@ def reprojection_chi2(T_cw: np.ndarray, X: np.ndarray, uv: np.ndarray, info: np.
     z = Xc[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         r = uv - np.column_stack([fx * Xc[:, 0] / z + cx, fy * Xc[:, 1] / z + cy])
-        chi2 = np.einsum("ni,nij,nj->n", r, info, r)
+        chi2 = r[:, 0] ** 2 * info[:, 0, 0] + 2 * r[:, 0] * r[:, 1] * info[:, 0, 1] + r[:, 1] ** 2 * info[:, 1, 1]
     chi2 = np.where((z > 0) & np.isfinite(chi2), chi2, np.inf)
     return chi2, z
 

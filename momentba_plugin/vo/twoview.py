@@ -37,7 +37,7 @@ def _hartley(x: np.ndarray):
 def _null_vectors(A: np.ndarray) -> np.ndarray:
     """(S, 9) unit vectors minimising |A v| for each A (S, r, 9): the eigenvector of the smallest
     eigenvalue of A^T A (9x9, cheap for any r; the inputs are Hartley-normalised)."""
-    _, V = np.linalg.eigh(np.einsum("sri,srj->sij", A, A))
+    _, V = np.linalg.eigh(A.transpose(0, 2, 1) @ A)
     return V[:, :, 0]
 
 
@@ -74,6 +74,13 @@ def pair_information(info1: np.ndarray, info2: np.ndarray) -> np.ndarray:
     return np.linalg.inv(np.linalg.inv(info1) + np.linalg.inv(info2))
 
 
+def quadratic_form(r: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """r^T M r for vectors r (..., N, 2) and symmetric 2x2 matrices M (N, 2, 2), written out
+    (an einsum of this shape is several times slower)."""
+    return (r[..., 0] ** 2 * M[:, 0, 0] + 2.0 * r[..., 0] * r[..., 1] * M[:, 0, 1]
+            + r[..., 1] ** 2 * M[:, 1, 1])
+
+
 def _homogeneous(x: np.ndarray) -> np.ndarray:
     return np.concatenate([x, np.ones((len(x), 1))], axis=1)
 
@@ -83,10 +90,10 @@ def homography_chi2(H: np.ndarray, x1, x2, info1, info2):
     h1, h2 = _homogeneous(x1), _homogeneous(x2)
 
     def transfer(M, src, dst, info):
-        p = np.einsum("sij,nj->sni", M, src)
+        p = (M @ src.T).transpose(0, 2, 1)
         with np.errstate(divide="ignore", invalid="ignore"):
             r = dst[None] - p[..., :2] / p[..., 2:]
-            c = np.einsum("sni,nij,snj->sn", r, info, r)
+            c = quadratic_form(r, info)
         return np.where(np.isfinite(c), c, np.inf)
 
     with np.errstate(all="ignore"):
@@ -99,15 +106,16 @@ def fundamental_chi2(F: np.ndarray, x1, x2, info1, info2):
     h1, h2 = _homogeneous(x1), _homogeneous(x2)
 
     def line_chi2(lines, pts, info):
+        cov = np.linalg.inv(info)
         d = (lines * pts[None]).sum(-1)
         n = lines[..., :2]
-        var = np.einsum("sni,nij,snj->sn", n, np.linalg.inv(info), n)
+        var = quadratic_form(n, cov)
         with np.errstate(divide="ignore", invalid="ignore"):
             c = d * d / var
         return np.where(np.isfinite(c), c, np.inf)
 
-    l2 = np.einsum("sij,nj->sni", F, h1)
-    l1 = np.einsum("sji,nj->sni", F, h2)
+    l2 = (F @ h1.T).transpose(0, 2, 1)
+    l1 = (F.transpose(0, 2, 1) @ h2.T).transpose(0, 2, 1)
     return line_chi2(l2, h2, info2), line_chi2(l1, h1, info1)
 
 
@@ -140,19 +148,26 @@ def _refine(best: ModelFit, hypotheses, chi2_fn, x1, x2, info1, info2, threshold
 
 
 def fit_models(x1, x2, info1, info2, *, iterations: int, rng, chi2_2dof: float, chi2_1dof: float,
-               refine_rounds: int = 3):
+               refine_rounds: int = 3, max_scored: int = 400):
     """(H fit, F fit): the best of ``iterations`` hypotheses each, from the same 8-point sets, each
-    then refit on its inliers. info1, info2: (N, 2, 2) information of each view's points."""
+    then refit on its inliers. info1, info2: (N, 2, 2) information of each view's points.
+
+    Hypotheses are ranked on at most ``max_scored`` matches drawn at random (the cost is
+    iterations x matches); the refit and the final scores use all matches."""
     info1 = info2 = pair_information(info1, info2)
-    sets = minimal_sets(len(x1), iterations, 8, rng)
+    n = len(x1)
+    sets = minimal_sets(n, iterations, 8, rng)
     Hs = homography_hypotheses(x1, x2, sets)
     Fs = fundamental_hypotheses(x1, x2, sets)
-    sH, inH = score(*homography_chi2(Hs, x1, x2, info1, info2), chi2_2dof, chi2_2dof)
+    sub = np.sort(rng.choice(n, max_scored, replace=False)) if n > max_scored else np.arange(n)
+    a, b, w = x1[sub], x2[sub], info1[sub]
+    sH, _ = score(*homography_chi2(Hs, a, b, w, w), chi2_2dof, chi2_2dof)
     # F's 1-dof test, with the 2-dof score threshold so both scores are comparable (ORB-SLAM)
-    sF, inF = score(*fundamental_chi2(Fs, x1, x2, info1, info2), chi2_1dof, chi2_2dof)
-    h, f = int(np.argmax(sH)), int(np.argmax(sF))
-    fit_h = _refine(ModelFit(Hs[h], float(sH[h]), inH[h]), homography_hypotheses, homography_chi2,
-                    x1, x2, info1, info2, chi2_2dof, chi2_2dof, refine_rounds)
-    fit_f = _refine(ModelFit(Fs[f], float(sF[f]), inF[f]), fundamental_hypotheses, fundamental_chi2,
-                    x1, x2, info1, info2, chi2_1dof, chi2_2dof, refine_rounds)
-    return fit_h, fit_f
+    sF, _ = score(*fundamental_chi2(Fs, a, b, w, w), chi2_1dof, chi2_2dof)
+    fits = []
+    for M, hyp, chi2_fn, th in ((Hs[int(np.argmax(sH))], homography_hypotheses, homography_chi2, chi2_2dof),
+                                (Fs[int(np.argmax(sF))], fundamental_hypotheses, fundamental_chi2, chi2_1dof)):
+        s_all, inl = score(*chi2_fn(M[None], x1, x2, info1, info2), th, chi2_2dof)
+        fits.append(_refine(ModelFit(M, float(s_all[0]), inl[0]), hyp, chi2_fn, x1, x2, info1, info2, th, chi2_2dof,
+                            refine_rounds))
+    return fits[0], fits[1]
