@@ -54,6 +54,10 @@ class InitializerConfig:
 class TrackingConfig:
     """Frame-to-frame tracking and pose-only optimisation."""
 
+    #: what the tracker matches each frame against: "keyframe" (the newest keyframe, or the
+    #: initialisation's reference frame: no drift along a track) or "previous" (the last frame:
+    #: smaller appearance change under fast motion, but positions drift along the track)
+    match_against: str = "keyframe"
     min_inliers: int = 25
     huber: float = 5.991
     pose_rounds: int = 4
@@ -121,6 +125,9 @@ def validate(cfg: VOConfig, source: str) -> None:
     if fe.covariance not in COVARIANCES:
         raise ConfigError(f"{source}: frontend.covariance must be one of {', '.join(COVARIANCES)}, "
                           f"got {fe.covariance!r}")
+    if cfg.tracking.match_against not in ("keyframe", "previous"):
+        raise ConfigError(f"{source}: tracking.match_against must be 'keyframe' or 'previous', "
+                          f"got {cfg.tracking.match_against!r}")
     positive = {"frontend.num_features": fe.num_features, "mapping.window": m.window,
                 "mapping.max_keyframes": m.max_keyframes, "tracking.min_inliers": cfg.tracking.min_inliers,
                 "initializer.ransac_iterations": cfg.initializer.ransac_iterations,

@@ -3,7 +3,10 @@ tracker and the anisotropic BA.
 
 States: INITIALISING (tracks from a reference frame, two-view initialisation tried at every frame)
 and TRACKING (constant-velocity prediction, tracker, pose-only optimisation, keyframes with local
-mapping). When tracking is lost the last tracked frame becomes the reference of a new
+mapping). Every frame the tracker matches the live tracks against the reference image (the newest
+keyframe, or the initialisation's reference frame; `tracking.match_against: previous` chains frame
+to frame instead), with search centres from the predicted pose: mapped tracks at their point's
+projection, candidates at their last position moved by the predicted motion at the median depth. When tracking is lost the last tracked frame becomes the reference of a new
 initialisation, and the new map is placed at that frame's pose with the scale chosen so the first
 new motion has the last known speed. Frames between a reference and the frame that initialises get
 their poses afterwards (pose-only against the new map), so they are not lost.
@@ -224,7 +227,11 @@ class VisualOdometry:
         else:
             predicted = search_centres(self.camera, T_pred, T_last, tr.uv_d, tr.uv, xyz, has_point, median_depth)
         t0 = time.perf_counter()
-        tf = track_into(self.tracker, self._ref_image, cur.image, tr.ref_uv_d, predicted, self.camera,
+        if self.config.tracking.match_against == "previous":
+            ref_image, ref_uv_d = self._prev.image, tr.uv_d
+        else:
+            ref_image, ref_uv_d = self._ref_image, tr.ref_uv_d
+        tf = track_into(self.tracker, ref_image, cur.image, ref_uv_d, predicted, self.camera,
                         self.config.tracking.border_px)
         self.timings["track"] += time.perf_counter() - t0
         return tf, idx, has_point

@@ -1,5 +1,6 @@
-"""Frame-to-frame tracking: constant-velocity prediction, search centres for the tracker, the
-tracker call, and pose-only optimisation with each observation's information matrix.
+"""Tracking a frame: search centres from the constant-velocity prediction, the tracker call (against
+the reference image the caller chooses), and pose-only optimisation with each observation's
+information matrix.
 
 Poses are ``T_cw`` (world -> camera). The velocity is the last relative motion
 ``V = T_cw[k-1] T_cw[k-2]^-1``, so the prediction is ``T_cw[k] = V T_cw[k-1]``.

@@ -1,0 +1,29 @@
+"""The VO on the shared real clips (slow: minutes each on two cores). Ground truth from the
+datasets; the KITTI bound is half the OpenCV two-view reference's r_rel on the same clip
+(0.090 deg/frame measured by eval/opencv_vo_reference.py)."""
+import pytest
+
+from conftest import data_path
+from momentba_plugin.io import load_sequence
+from momentba_plugin.vo import VOConfig
+from momentba_plugin.vo.evaluation import evaluate_run
+from momentba_plugin.vo.runner import run_sequence
+
+pytestmark = pytest.mark.slow
+
+
+def test_euroc_stationary_clip_does_not_initialise(tmp_path):
+    seq = load_sequence(data_path("euroc_V1_01_micro"))
+    summary = run_sequence(seq, tmp_path, VOConfig(), quiet=True)
+    # the drone stands still (<= 3.4 mm): no two-view initialisation may pass the parallax test
+    assert summary["frames_tracked"] == 0 and summary["maps"] == []
+    assert summary["counters"]["init_attempts"] > 50
+    assert summary["frames_lost"] == len(seq)
+
+
+def test_kitti_s1_tracked_and_twice_as_accurate_as_opencv(tmp_path):
+    seq = load_sequence(data_path("kitti_odometry"))
+    run_sequence(seq, tmp_path, VOConfig(), quiet=True)
+    r = evaluate_run(seq, tmp_path)
+    assert r["tracked_fraction"] >= 0.95
+    assert r["r_rel"] < 0.5 * 0.090
