@@ -55,12 +55,12 @@ def bench_classic(kind, imgs, n):
     step, det = [], []
     for prev, cur in zip(imgs[1:], imgs[2:]):
         t0 = time.perf_counter()
-        kps = t.detect(prev)
+        kps = t.detect(prev.copy() if kind == "orb" else prev)  # a copy: ORB caches features per image
         t1 = time.perf_counter()
         t.track(prev, cur, kps)
         t2 = time.perf_counter()
         det.append(t1 - t0)
-        step.append(t2 - t1 if kind == "lk" else t2 - t0)  # ORB must detect+describe every frame
+        step.append(t2 - t1)  # ORB's track detects + describes the new frame and matches
     return {"detect": 1e3 * np.median(det), "full": 1e3 * np.median(step), "n": len(kps)}
 
 
