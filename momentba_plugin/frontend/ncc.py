@@ -1,12 +1,12 @@
 """The `ncc` similarity: zero-mean NCC of grey patches (no weights), on a Gaussian pyramid."""
 from __future__ import annotations
 
-from momentba_plugin.frontend.ncc_response import ncc_response_maps
+from momentba_plugin.frontend.ncc_response import NccImage, ncc_maps
 from momentba_plugin.frontend.pyramid import build_pyramid
 
 
 class NccSimilarity:
-    """Backend of SimilarityTracker(kind="ncc"). Prepared image: list of pyramid levels (grey float32)."""
+    """Backend of SimilarityTracker(kind="ncc"). Prepared image: list of pyramid levels (`NccImage`)."""
 
     name = "ncc"
     default_tau = 0.02  #: METHOD_NOTES: tau 0.02 gave the best BA on the TartanAir clip with NCC
@@ -16,7 +16,7 @@ class NccSimilarity:
         self.patch_radius = int(patch_radius)
 
     def prepare(self, grey, levels: int):
-        return build_pyramid(grey, levels)
+        return [NccImage(level, self.patch_radius) for level in build_pyramid(grey, levels)]
 
     def num_levels(self, prepared) -> int:
         return len(prepared)
@@ -24,8 +24,7 @@ class NccSimilarity:
     def responses(self, ref, cur, level, ref_points, centres, radius):
         """(response (N, S, S) torch float32, valid (N, S, S) torch bool) at pyramid `level`
         (points in that level's px)."""
-        return ncc_response_maps(ref[level], cur[level], ref_points, centres,
-                                 patch_radius=self.patch_radius, search_radius=radius)
+        return ncc_maps(ref[level], cur[level], ref_points, centres, radius)
 
     def detection_score(self, prepared, texture):
         """(score map, stride): the Shi-Tomasi map `texture` itself, at full resolution."""

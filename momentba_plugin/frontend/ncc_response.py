@@ -7,17 +7,25 @@ bilinearly at the sub-pixel reference point) with the current-image patch centre
 
     NCC = sum (T - mean T)(I - mean I) / sqrt(sum (T - mean T)^2 * sum (I - mean I)^2)   in [-1, 1]
 
-(OpenCV's TM_CCOEFF_NORMED). All N maps come from one gather of the (2R+2p+1)^2 search regions, one
-depthwise convolution (each region with its own template) and two box sums; no loop over keypoints.
+(OpenCV's TM_CCOEFF_NORMED). As the template is made zero-mean and unit-norm, the numerator is a
+plain correlation with I, one depthwise convolution for all N maps (each search region with its own
+template); the denominator depends on the current image only, so `NccImage` computes it once per
+image for every pixel (float64 integral images) and a map gathers its window of it. All windows are
+cut from padded copies of the image (no per-cell index arithmetic); no loop over keypoints.
 A cell whose patch leaves the current image is invalid (valid = False, value 0); a reference patch
 that leaves the reference image makes the whole map invalid; a textureless patch or window gives 0
 (a flat map, which the covariance step flags FLAT).
+
+`ncc_response_maps` takes plain images; a tracker that searches the same image many times keeps
+`NccImage`s and calls `ncc_maps`.
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from numpy.lib.stride_tricks import sliding_window_view
 
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.image import to_grey_float32
@@ -41,31 +49,135 @@ def _points(name: str, pts, n: int | None = None) -> np.ndarray:
     return arr
 
 
+def _radius(name: str, value) -> int:
+    r = int(value)
+    if r < 1 or r != value:
+        raise ConfigError(f"{name}: expected an integer >= 1 (pixels), got {value!r}")
+    return r
+
+
+class PaddedImage:
+    """A 2-D array with a border of `pad` px on each side, grown on demand, to cut (N, s, s) windows
+    from. mode 'edge': the border repeats the edge pixels (a window equals indexing with clipped
+    coordinates); 'zero': the border is 0."""
+
+    def __init__(self, array: np.ndarray, mode: str):
+        self.array = array
+        self.mode = mode
+        self.pad = -1
+        self.padded = array
+
+    def windows(self, origin: np.ndarray, size: int) -> np.ndarray:
+        """(N, size, size) copies of the array at rows origin[:, 1] + [0, size), columns origin[:, 0]
+        + [0, size) (origin (N, 2) int64 (x, y), may lie outside). With pad >= size, a window that
+        starts beyond the border is moved onto it, which for 'edge' is the same as clipping every
+        coordinate and for 'zero' is all zeros, as every covered position is outside the array."""
+        if self.pad < size:
+            self.pad = max(size, 2 * self.pad)
+            border = cv2.BORDER_REPLICATE if self.mode == "edge" else cv2.BORDER_CONSTANT
+            self.padded = cv2.copyMakeBorder(self.array, *(4 * [self.pad]), border, value=0)
+        Hp, Wp = self.padded.shape
+        x = np.clip(origin[:, 0] + self.pad, 0, Wp - size)
+        y = np.clip(origin[:, 1] + self.pad, 0, Hp - size)
+        return sliding_window_view(self.padded, (size, size))[y, x]
+
+
+class NccImage:
+    """One image prepared for NCC with (2p+1)^2 patches: `grey` (H, W) float32 in [0, 1] and, on
+    first use, `inv_norm` (H, W) float32 = 1 / sqrt(sum over the patch centred on each pixel of
+    (I - mean I)^2), 0 where that patch leaves the image or is textureless. Keep one per image and
+    pyramid level to search it many times."""
+
+    def __init__(self, grey: np.ndarray, patch_radius: int = 4):
+        self.grey = np.ascontiguousarray(grey, dtype=np.float32)
+        if self.grey.ndim != 2:
+            raise ConfigError(f"NccImage: expected a 2-D grey image, got shape {self.grey.shape}")
+        self.patch_radius = _radius("patch_radius", patch_radius)
+        self.shape = self.grey.shape
+        self.padded_grey = PaddedImage(self.grey, "edge")
+        self._inv_norm: PaddedImage | None = None
+
+    @property
+    def inv_norm(self) -> PaddedImage:
+        if self._inv_norm is None:
+            self._inv_norm = PaddedImage(_inverse_patch_norm(self.grey, self.patch_radius), "zero")
+        return self._inv_norm
+
+    def patches(self, points: np.ndarray, radius: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Bilinear (N, 2r+1, 2r+1) patches around sub-pixel points (N, 2) (x, y) and inside (N,)
+        (every sample within [0, W-1] x [0, H-1]); samples outside take the nearest edge pixel."""
+        H, W = self.shape
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        inside = ((points[:, 0] - radius >= 0) & (points[:, 0] + radius <= W - 1)
+                  & (points[:, 1] - radius >= 0) & (points[:, 1] + radius <= H - 1))
+        corner = np.floor(points)
+        frac = (points - corner).astype(np.float32)
+        block = self.padded_grey.windows(corner.astype(np.int64) - radius, 2 * radius + 2)  # (N, K+1, K+1)
+        fx, fy = frac[:, 0, None, None], frac[:, 1, None, None]
+        rows = block[:, :, :-1] * (1 - fx) + block[:, :, 1:] * fx
+        return torch.from_numpy(rows[:, :-1] * (1 - fy) + rows[:, 1:] * fy), torch.from_numpy(inside)
+
+
+def _inverse_patch_norm(grey: np.ndarray, p: int) -> np.ndarray:
+    """(H, W) float32: 1 / sqrt(sum (I - mean I)^2) over the (2p+1)^2 patch centred on each pixel,
+    from float64 box sums of I and I^2 (so the difference does not cancel); 0 where the patch leaves
+    the image or is textureless (energy <= _MIN_ENERGY)."""
+    K = 2 * p + 1
+    g64 = grey.astype(np.float64)
+    box = cv2.boxFilter(g64, -1, (K, K), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    box_sq = cv2.sqrBoxFilter(g64, -1, (K, K), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    energy = (box_sq - box * box * (1.0 / (K * K))).astype(np.float32)
+    blank = energy <= _MIN_ENERGY
+    out = 1.0 / np.sqrt(np.maximum(energy, _MIN_ENERGY, out=energy))
+    out[blank] = 0.0
+    out[:p], out[-p:], out[:, :p], out[:, -p:] = 0.0, 0.0, 0.0, 0.0
+    return out
+
+
 def sample_patches(image: torch.Tensor, points: np.ndarray, radius: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Bilinear (N, 2r+1, 2r+1) patches of image (H, W) around sub-pixel points (N, 2); and inside (N,)
     (every sample lies within [0, W-1] x [0, H-1])."""
-    H, W = image.shape
-    k = np.arange(-radius, radius + 1, dtype=np.float64)
-    inside = (points[:, 0] - radius >= 0) & (points[:, 0] + radius <= W - 1) & (points[:, 1] - radius >= 0) & (points[:, 1] + radius <= H - 1)
-    x0f, y0f = np.floor(points[:, 0]), np.floor(points[:, 1])
-    fx = torch.from_numpy((points[:, 0] - x0f).astype(np.float32))[:, None, None]
-    fy = torch.from_numpy((points[:, 1] - y0f).astype(np.float32))[:, None, None]
-    xs = (x0f[:, None] + k[None, :]).astype(np.int64)  # (N, K)
-    ys = (y0f[:, None] + k[None, :]).astype(np.int64)
-    x0 = torch.from_numpy(np.clip(xs, 0, W - 1))[:, None, :]
-    x1 = torch.from_numpy(np.clip(xs + 1, 0, W - 1))[:, None, :]
-    y0 = torch.from_numpy(np.clip(ys, 0, H - 1))[:, :, None]
-    y1 = torch.from_numpy(np.clip(ys + 1, 0, H - 1))[:, :, None]
-    top = image[y0, x0] * (1 - fx) + image[y0, x1] * fx
-    bottom = image[y1, x0] * (1 - fx) + image[y1, x1] * fx
-    return top * (1 - fy) + bottom * fy, torch.from_numpy(inside)
+    return NccImage(image.numpy(), radius).patches(points, radius)
 
 
-def box_sums(x: torch.Tensor, k: int) -> torch.Tensor:
-    """Sums over every k x k window of maps x (N, h, w) -> (N, h-k+1, w-k+1), by an integral image
-    (use float64 input: the corner differences cancel)."""
-    ii = F.pad(x.cumsum(1).cumsum(2), (1, 0, 1, 0))
-    return ii[:, k:, k:] - ii[:, :-k, k:] - ii[:, k:, :-k] + ii[:, :-k, :-k]
+def ncc_maps(ref: NccImage, cur: NccImage, ref_points, centres, search_radius: int = 20):
+    """`ncc_response_maps` on prepared images (same patch radius); see there."""
+    if ref.patch_radius != cur.patch_radius:
+        raise ConfigError(f"ncc_maps: patch radii differ (ref {ref.patch_radius}, cur {cur.patch_radius})")
+    p, R = ref.patch_radius, _radius("search_radius", search_radius)
+    pts = _points("ref_points", ref_points)
+    n = pts.shape[0]
+    ctr = _points("centres", centres, n)
+    S, K = 2 * R + 1, 2 * p + 1
+    if n == 0:
+        return torch.zeros(0, S, S), torch.zeros(0, S, S, dtype=torch.bool)
+
+    # Templates: zero-mean, unit norm; all zero when textureless or when the reference patch leaves
+    # the reference image, which makes the whole map 0.
+    tmpl, ref_inside = ref.patches(pts, p)
+    tmpl = tmpl - tmpl.mean((1, 2), keepdim=True)
+    energy = (tmpl * tmpl).sum((1, 2))
+    usable = (energy > _MIN_ENERGY) & ref_inside
+    tmpl = tmpl * torch.where(usable, energy.clamp(min=_MIN_ENERGY).rsqrt(), torch.zeros_like(energy))[:, None, None]
+
+    # Cells valid where the current patch fits in the image (and the reference patch in its image).
+    Hc, Wc = cur.shape
+    origin = response_origin(ctr, R)  # image position of cell (0, 0)
+    cell_x, cell_y = origin[:, 0:1] + np.arange(S), origin[:, 1:2] + np.arange(S)
+    ok_x = (cell_x - p >= 0) & (cell_x + p <= Wc - 1)
+    ok_y = (cell_y - p >= 0) & (cell_y + p <= Hc - 1) & ref_inside.numpy()[:, None]
+    valid = torch.from_numpy(ok_y[:, :, None] & ok_x[:, None, :])
+
+    # Numerator: each search region (S+2p)^2 correlated with its own template (depthwise conv =
+    # cross-correlation). The region's centre value is subtracted for conditioning only (the template
+    # is zero-mean, so an offset does not change the result; without it float32 sums of ~81 values
+    # near 0.5 lose digits that the division by a small window norm would magnify).
+    region = cur.padded_grey.windows(origin - p, S + 2 * p)
+    region -= region[:, R + p, R + p].copy()[:, None, None]
+    num = F.conv2d(torch.from_numpy(region)[None], tmpl[:, None], groups=n)[0]  # (N, S, S)
+    # Denominator: the current image's per-pixel 1 / patch norm (0 where invalid or textureless).
+    num *= torch.from_numpy(cur.inv_norm.windows(origin, S))
+    return num.clamp_(-1.0, 1.0), valid
 
 
 def ncc_response_maps(ref_image, cur_image, ref_points, centres, patch_radius: int = 4, search_radius: int = 20):
@@ -78,46 +190,8 @@ def ncc_response_maps(ref_image, cur_image, ref_points, centres, patch_radius: i
 
     Returns (response (N, 2R+1, 2R+1) float32 torch in [-1, 1], valid (N, 2R+1, 2R+1) bool torch).
     """
-    p, R = int(patch_radius), int(search_radius)
-    if p < 1 or p != patch_radius:
-        raise ConfigError(f"patch_radius: expected an integer >= 1 (pixels), got {patch_radius!r}")
-    if R < 1 or R != search_radius:
-        raise ConfigError(f"search_radius: expected an integer >= 1 (pixels), got {search_radius!r}")
-    ref = torch.from_numpy(to_grey_float32(ref_image, "ref_image"))
-    cur = torch.from_numpy(to_grey_float32(cur_image, "cur_image"))
-    pts = _points("ref_points", ref_points)
-    n = pts.shape[0]
-    ctr = _points("centres", centres, n)
-    S, K = 2 * R + 1, 2 * p + 1
-    if n == 0:
-        return torch.zeros(0, S, S), torch.zeros(0, S, S, dtype=torch.bool)
-
-    # Templates: zero-mean, unit norm (textureless -> all zero, so the whole map is 0).
-    tmpl, ref_inside = sample_patches(ref, pts, p)
-    tmpl = tmpl - tmpl.mean((1, 2), keepdim=True)
-    energy = (tmpl * tmpl).sum((1, 2))
-    textured = energy > _MIN_ENERGY
-    tmpl = tmpl * torch.where(textured, energy.clamp(min=_MIN_ENERGY).rsqrt(), torch.zeros_like(energy))[:, None, None]
-
-    # Search regions (N, S+2p, S+2p) around the integer centres; cells valid where the patch fits.
-    Hc, Wc = cur.shape
-    origin = response_origin(ctr, R)  # image position of cell (0, 0)
-    span = np.arange(-p, S + p)
-    xs, ys = origin[:, 0:1] + span, origin[:, 1:2] + span  # (N, S+2p)
-    region = cur[torch.from_numpy(np.clip(ys, 0, Hc - 1))[:, :, None], torch.from_numpy(np.clip(xs, 0, Wc - 1))[:, None, :]]
-    cell_x, cell_y = origin[:, 0:1] + np.arange(S), origin[:, 1:2] + np.arange(S)
-    ok_x = torch.from_numpy((cell_x - p >= 0) & (cell_x + p <= Wc - 1))
-    ok_y = torch.from_numpy((cell_y - p >= 0) & (cell_y + p <= Hc - 1))
-    valid = ok_y[:, :, None] & ok_x[:, None, :] & ref_inside[:, None, None]
-
-    # Numerator: each region correlated with its own template (depthwise conv = cross-correlation).
-    region = region - region.mean((1, 2), keepdim=True)  # conditioning only: NCC ignores offsets
-    num = F.conv2d(region[None], tmpl[:, None], groups=n)[0]  # (N, S, S)
-    # Denominator: sum over each patch of (I - mean I)^2 = sum I^2 - (sum I)^2 / K^2, by box sums.
-    r64 = region.double()
-    box_sum, box_sq = box_sums(r64, K), box_sums(r64 * r64, K)
-    var = (box_sq - box_sum * box_sum / (K * K)).clamp(min=0.0).float()
-    flat = var <= _MIN_ENERGY
-    response = num * torch.where(flat, torch.zeros_like(var), var.clamp(min=_MIN_ENERGY).rsqrt())
-    response = torch.where(valid, response.clamp(-1.0, 1.0), torch.zeros_like(response))
-    return response, valid
+    p = _radius("patch_radius", patch_radius)
+    _radius("search_radius", search_radius)
+    ref = NccImage(to_grey_float32(ref_image, "ref_image"), p)
+    cur = NccImage(to_grey_float32(cur_image, "cur_image"), p)
+    return ncc_maps(ref, cur, ref_points, centres, search_radius)
