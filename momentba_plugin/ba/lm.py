@@ -265,7 +265,9 @@ def solve_ba(T_cw, points, cam_idx, pt_idx, uv, info, K, *, fixed=(0,), fixed_po
     if unseen:
         notes.append(f"{unseen} free poses without usable observations kept fixed")
     if not converged:
-        log.warning("solve_ba: %s", status)
+        # a fixed iteration budget (ORB-SLAM-style local BA) ends here by design: the result's
+        # `converged` and `status` carry it, the log only at debug level
+        log.debug("solve_ba: %s", status)
     return BAResult(T_cw=T, points=X, cost_initial=cost0, cost_final=cost_final, iterations=iters, inliers=inliers,
                     rejected=~active, time_s=time.perf_counter() - t0, converged=converged, status=status,
                     message="; ".join(notes), pose_cov=cov, cost_history=history)
