@@ -1,34 +1,42 @@
 """Speed of the covariance step (and of the NCC response maps that feed it), float32, CPU.
 
-    .venv/bin/python benchmarks/bench_covariance.py [--threads 2] [--repeats 7] [--profile]
+    .venv/bin/python benchmarks/bench_covariance.py [--threads 2] [--repeats 7] [--breakdown] [--profile]
 
-Prints a markdown table: per call the best of `repeats` timings (each the mean of a few calls),
-and covariances per second. Target (issue 4): >= 1e6 covariances/s for 41x41 maps (1000 in <= 1 ms).
+Prints the machine load (`os.getloadavg`) and a markdown table: per call the best of `repeats`
+timings (each the mean of a few calls) and the median, and covariances per second; two kinds of
+41x41 maps: smooth synthetic peaks (values >= -0.4) and NCC maps of a white-noise image pair (values
+down to -1, so exp(C/tau) reaches the subnormal range without the logit floor). --breakdown times
+each stage of the full step on its own (N = 1000), to show where the time goes. Target (issue 4):
+>= 1e6 covariances/s for 41x41 maps (1000 in <= 1 ms).
 """
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
 import torch
 
-from momentba_plugin.covariance import covariance_from_response, moment_covariance
+from momentba_plugin.covariance import clamp_eigenvalues, covariance_from_response, moment_covariance
+from momentba_plugin.covariance.model import locate_peaks, make_covariance
+from momentba_plugin.covariance.moments import flat_maps, logit_floor, window_basis
+from momentba_plugin.covariance.peak import argmax_2d, subpixel_offset
 from momentba_plugin.frontend.ncc_response import ncc_response_maps
 
 OPTS = dict(tau=0.02, sigma_w=15.0, eig_min=0.01, eig_max=100.0)
 
 
-def best_time(fn, repeats: int, inner: int) -> float:
-    """Best over `repeats` of the mean time of `inner` calls, seconds."""
+def timings(fn, repeats: int, inner: int) -> tuple[float, float]:
+    """(best, median) over `repeats` of the mean time of `inner` calls, seconds."""
     fn()
-    best = float("inf")
+    ts = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         for _ in range(inner):
             fn()
-        best = min(best, (time.perf_counter() - t0) / inner)
-    return best
+        ts.append((time.perf_counter() - t0) / inner)
+    return min(ts), float(np.median(ts))
 
 
 def synthetic_responses(n: int, size: int = 41, seed: int = 0) -> torch.Tensor:
@@ -41,49 +49,106 @@ def synthetic_responses(n: int, size: int = 41, seed: int = 0) -> torch.Tensor:
     return (torch.exp(-d2) * 1.4 - 0.4 + 0.05 * torch.randn(n, size, size, generator=g)).clamp(-1, 1)
 
 
+def noise_pair(seed: int = 0):
+    """A 640x480 white-noise image (blurred a little) and a copy shifted by (3, 2) px."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    ref = cv2.GaussianBlur(rng.uniform(0, 255, (480, 640)).astype(np.float32), (0, 0), 1.0)
+    return ref, np.roll(ref, (2, 3), axis=(0, 1))
+
+
+def ncc_maps(n: int, seed: int = 0):
+    """(response, valid, points) of n keypoints of `noise_pair`, 9x9 patches, 41x41 maps, some at the border."""
+    ref, cur = noise_pair(seed)
+    rng = np.random.default_rng(seed)
+    pts = np.stack([rng.uniform(8, 632, n), rng.uniform(8, 472, n)], 1)
+    response, valid = ncc_response_maps(ref, cur, pts, pts, 4, 20)
+    return response, valid, pts
+
+
+def breakdown(C: torch.Tensor, repeats: int) -> list[tuple[str, float, float]]:
+    """Per-stage timings of the full step on maps C (N, H, W) (no mask)."""
+    N, H, W = C.shape
+    inv_tau = 1.0 / OPTS["tau"]
+    idx, peak = argmax_2d(C)
+    peaks = locate_peaks(C)
+    logits = torch.add((peak * -inv_tau)[:, None, None], C, alpha=inv_tau)
+    buf = torch.empty_like(C)
+    E = logits.clamp(min=logit_floor(C.dtype)).exp()
+    B, _ = window_basis(peaks.mu, (W, H), 1.0, 1.0 / (2 * OPTS["sigma_w"] ** 2))
+    By, Bx = B[:, 1, :, :H], B[:, 0, :, :W]
+    T = torch.bmm(By, E)
+    raw = torch.bmm(torch.bmm(By, E), Bx.transpose(1, 2))[:, 1:, 1:]
+    model = make_covariance(**OPTS)
+    stages = [
+        ("argmax (numpy, one pass) + peak value", lambda: argmax_2d(C)),
+        ("sub-pixel quadratic fit (3x3 gather, small ops)", lambda: subpixel_offset(C, idx)),
+        ("scale + shift, torch.add(alpha) -> new buffer", lambda: torch.add((peak * -inv_tau)[:, None, None], C, alpha=inv_tau, out=buf)),
+        ("logit floor, clamp_ in place", lambda: buf.copy_(logits).clamp_(min=logit_floor(C.dtype))),
+        ("  (the copy_ inside the line above)", lambda: buf.copy_(logits)),
+        ("exp_ in place", lambda: buf.copy_(logits).clamp_(min=-60.0).exp_()),
+        ("window basis (N, 2, 3, 41)", lambda: window_basis(peaks.mu, (W, H), 1.0, 1.0 / 450)),
+        ("bmm B_y @ E  (N, 3, 41) x (N, 41, 41)", lambda: torch.bmm(By, E)),
+        ("bmm T @ B_x^T (N, 3, 41) x (N, 41, 3)", lambda: torch.bmm(T, Bx.transpose(1, 2))),
+        ("flat probe", lambda: flat_maps(C, E, peak, None, OPTS["tau"])),
+        ("eigenvalue clamp (closed form, small ops)", lambda: clamp_eigenvalues(raw, 0.01, 100.0)),
+        ("locate_peaks total", lambda: locate_peaks(C)),
+        ("covariance_at total (given peaks)", lambda: model.covariance_at(peaks)),
+        ("covariance_from_response total", lambda: covariance_from_response(C, **OPTS)),
+    ]
+    return [(name, *timings(fn, repeats, 20)) for name, fn in stages]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--profile", action="store_true", help="torch profiler table of the full step, N=1000")
+    ap.add_argument("--breakdown", action="store_true", help="time each stage of the full step, N = 1000 NCC maps")
+    ap.add_argument("--profile", action="store_true", help="torch profiler table of the full step, N = 1000")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     rows = []
     with torch.inference_mode():
         for n in (1000, 10000):
-            C = synthetic_responses(n)
-            mu = torch.full((n, 2), 20.0) + torch.rand(n, 2) - 0.5
             inner = max(1, 20000 // n)
-            t = best_time(lambda: moment_covariance(C, mu, **OPTS), args.repeats, inner)
-            rows.append(("moment_covariance (given mu)", n, t))
-            t = best_time(lambda: covariance_from_response(C, **OPTS), args.repeats, inner)
-            rows.append(("covariance_from_response (argmax + sub-pixel + moments)", n, t))
-            valid = torch.ones_like(C, dtype=torch.bool)
-            valid[:, :, :5] = False
-            t = best_time(lambda: covariance_from_response(C, valid=valid, **OPTS), args.repeats, inner)
-            rows.append(("covariance_from_response with a border mask", n, t))
+            for kind, (C, valid) in (("synthetic", (synthetic_responses(n), None)), ("NCC", ncc_maps(n)[:2])):
+                mu = torch.full((n, 2), 20.0) + torch.rand(n, 2) - 0.5
+                t = timings(lambda: moment_covariance(C, mu, **OPTS), args.repeats, inner)
+                rows.append((f"moment_covariance (given mu), {kind} maps", n, *t))
+                t = timings(lambda: covariance_from_response(C, **OPTS), args.repeats, inner)
+                rows.append((f"covariance_from_response (argmax + sub-pixel + moments), {kind} maps", n, *t))
+                if valid is not None:
+                    frac = 1 - float(valid.float().mean())
+                    t = timings(lambda: covariance_from_response(C, valid=valid, **OPTS), args.repeats, inner)
+                    rows.append((f"covariance_from_response with the border mask ({frac:.1%} cells masked), NCC maps", n, *t))
+        ref, cur = noise_pair()
+        pts = ncc_maps(1)[2]
+        pts = np.random.default_rng(1).uniform([40, 40], [600, 440], (1000, 2))
+        t = timings(lambda: ncc_response_maps(ref, cur, pts + 0.3, pts + 1.0), max(3, args.repeats // 2), 1)
+        rows.append(("ncc_response_maps (9x9 patch, 41x41 map, 640x480)", 1000, *t))
 
-        rng = np.random.default_rng(0)
-        ref = (rng.uniform(0, 255, (480, 640))).astype(np.float32)
-        ref = np.ascontiguousarray(ref)
-        cur = np.roll(ref, (2, 3), axis=(0, 1))
-        pts = rng.uniform(40, 600, (1000, 2)).astype(np.float32)
-        pts[:, 1] = rng.uniform(40, 440, 1000)
-        t = best_time(lambda: ncc_response_maps(ref, cur, pts + 0.3, pts + 1.0), max(3, args.repeats // 2), 1)
-        rows.append(("ncc_response_maps (9x9 patch, 41x41 map, 640x480)", 1000, t))
+    load = os.getloadavg()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float32, inference mode; "
+          f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} cores\n")
+    print("| step | N | best (ms) | median (ms) | per match, best (us) | matches / s, best |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    for name, n, best, med in rows:
+        print(f"| {name} | {n} | {best * 1e3:.3f} | {med * 1e3:.3f} | {best / n * 1e6:.3f} | {n / best:.3g} |")
 
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float32, inference mode\n")
-    print("| step | N | time per call (ms) | per match (us) | matches / s |")
-    print("| --- | ---: | ---: | ---: | ---: |")
-    for name, n, t in rows:
-        print(f"| {name} | {n} | {t * 1e3:.3f} | {t / n * 1e6:.3f} | {n / t:.3g} |")
-
+    if args.breakdown:
+        C = ncc_maps(1000)[0]
+        with torch.inference_mode():
+            stages = breakdown(C, args.repeats * 3)
+        print("\n| stage (N = 1000 NCC maps, no mask) | best (ms) | median (ms) |\n| --- | ---: | ---: |")
+        for name, best, med in stages:
+            print(f"| {name} | {best * 1e3:.3f} | {med * 1e3:.3f} |")
     if args.profile:
-        C = synthetic_responses(1000)
+        C = ncc_maps(1000)[0]
         with torch.inference_mode(), torch.profiler.profile() as prof:
             for _ in range(20):
                 covariance_from_response(C, **OPTS)
-        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20))
     return 0
 
 

@@ -253,3 +253,41 @@ def test_bad_arguments_raise_config_error():
     with pytest.raises(ConfigError, match="response"):
         moment_covariance(torch.zeros(5, 5), torch.zeros(1, 2), tau=1.0, eig_min=0.1, eig_max=1.0)
     assert math.isfinite(float(moment_covariance(C, torch.zeros(2, 2), tau=1.0, eig_min=0.1, eig_max=1.0).sum()))
+
+
+def test_masked_cells_never_win_the_argmax(rng):
+    C = torch.tensor(rng.uniform(-1, 1, (3, H, W)))
+    valid = torch.ones(3, H, W, dtype=torch.bool)
+    valid[:, :, :6] = False
+    C[0, 20, 2] = 50.0  # the global maximum lies in a masked cell
+    C[1, 3, 3] = float("inf")
+    C[2, 30, 1] = float("nan")
+    res = covariance_from_response(C, tau=0.05, eig_min=0.01, eig_max=64.0, valid=valid)
+    cropped = covariance_from_response(C[:, :, 6:], tau=0.05, eig_min=0.01, eig_max=64.0)
+    torch.testing.assert_close(res.mu, cropped.mu + torch.tensor([6.0, 0.0], dtype=torch.float64))
+    torch.testing.assert_close(res.peak, C[:, :, 6:].flatten(1).amax(1))
+    torch.testing.assert_close(res.Sigma, cropped.Sigma)
+    assert not (res.flags & int(CovFlag.UNINFORMATIVE)).any()
+
+
+def test_flat_flag_with_a_border_mask_and_a_near_flat_map():
+    C = torch.full((3, H, W), 0.2, dtype=torch.float64)
+    C[1, 25, 30] += 1e-4  # 2e-3 tau (tau = 0.05): a real, if tiny, peak
+    valid = torch.ones(3, H, W, dtype=torch.bool)
+    valid[:, :15] = False  # top rows outside the image
+    C[2, :15] = 3.0  # and what lies there must not matter
+    res = covariance_from_response(C, tau=0.05, eig_min=0.01, eig_max=64.0, valid=valid)
+    assert [bool(f & CovFlag.FLAT) for f in res.flags] == [True, False, True]
+
+
+def test_far_negative_responses_float32_matches_float64(rng):
+    """tau 0.01 and NCC-range maps put exp(C/tau - max) far into the float32 subnormal range; the
+    logit floor must not change the result."""
+    C = torch.tensor(rng.uniform(-1, 1, (20, H, W)))
+    C[:, 20, 20] = 1.0
+    mu = torch.tensor(rng.uniform(18, 22, (20, 2)))
+    r64 = moment_covariance(C, mu, tau=0.01, return_details=True, **WIDE)
+    r32 = moment_covariance(C.float(), mu.float(), tau=0.01, return_details=True, **WIDE)
+    for i, (_, S, _) in enumerate(brute_force(C, mu.numpy(), 0.01)):
+        np.testing.assert_allclose(r64.raw[i].numpy(), S, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(r32.raw.double(), r64.raw, rtol=1e-3, atol=1e-5)  # float32 logits: ~1e-5 tau

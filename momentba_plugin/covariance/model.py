@@ -19,7 +19,7 @@ import torch
 
 from momentba_plugin.covariance import checks
 from momentba_plugin.covariance.flags import CovFlag
-from momentba_plugin.covariance.moments import masked_response, window_moments
+from momentba_plugin.covariance.moments import window_moments
 from momentba_plugin.covariance.peak import subpixel_peak
 from momentba_plugin.covariance.structure import structure_covariance
 from momentba_plugin.errors import ConfigError
@@ -43,7 +43,7 @@ class CovarianceResult:
 class Peaks:
     """Located peaks of N response maps: what does not depend on tau, sigma_w or the kind."""
 
-    C: torch.Tensor  #: (N, H, W) response with masked cells at -inf
+    C: torch.Tensor  #: (N, H, W) response as given (cells outside valid may hold anything)
     valid: torch.Tensor | None  #: (N, H, W) bool or None
     mu: torch.Tensor  #: (N, 2) sub-pixel peak, map cells
     peak: torch.Tensor  #: (N,) max value
@@ -51,11 +51,10 @@ class Peaks:
 
 
 def locate_peaks(response, valid=None) -> Peaks:
-    """Check the maps, mask them, find the integer argmax and its sub-pixel refinement."""
+    """Check the maps, find the integer argmax over the valid cells and its sub-pixel refinement."""
     response, valid = checks.response_maps(response, valid)
-    C = masked_response(response, valid)
-    mu, peak, border = subpixel_peak(C, valid)
-    return Peaks(C, valid, mu, peak, border)
+    mu, peak, border = subpixel_peak(response, valid)
+    return Peaks(response, valid, mu, peak, border)
 
 
 @dataclass(frozen=True)
@@ -92,25 +91,31 @@ class CovarianceModel:
             cell_size=self.cell_size, want_entropy=return_entropy,
         )
         flags = mom.flags | peaks.flags
-        uninformative = (flags & int(CovFlag.UNINFORMATIVE)) != 0
-        eye = torch.eye(2, dtype=C.dtype, device=C.device).expand(C.shape[0], 2, 2)
-        if self.kind == "anisotropic":
+        if self.kind == "anisotropic":  # window_moments already gave the uninformative maps eig_max * I
             Sigma = mom.Sigma
-        elif self.kind == "isotropic":
-            Sigma = 0.5 * (mom.Sigma[:, 0, 0] + mom.Sigma[:, 1, 1])[:, None, None] * eye
-        elif self.kind == "constant":
-            Sigma = eye.clone()
-        else:  # structure
-            clean = torch.where(torch.isfinite(C), C, torch.zeros_like(C))
-            finite = torch.isfinite(C) if valid is None else (valid & torch.isfinite(C))
-            Sigma = structure_covariance(
-                clean, mu, window=self.structure_window, scale=self.structure_scale,
-                eig_min=self.eig_min, eig_max=self.eig_max, valid=finite,
-            ) if C.shape[0] else C.new_zeros(0, 2, 2)
-            Sigma = Sigma * (self.cell_size**2) if self.cell_size != 1.0 else Sigma
-        Sigma = torch.where(uninformative[:, None, None], self.eig_max * eye, Sigma)
+        else:
+            Sigma = self._other_kind(C, valid, mu, mom.Sigma)
+            uninformative = (flags & int(CovFlag.UNINFORMATIVE)) != 0
+            eye = torch.eye(2, dtype=C.dtype, device=C.device)
+            Sigma = torch.where(uninformative[:, None, None], self.eig_max * eye, Sigma)
         return CovarianceResult(mu=mu, Sigma=Sigma, flags=flags, peak=peaks.peak, entropy=mom.entropy,
                                 moment_Sigma=mom.Sigma)
+
+    def _other_kind(self, C, valid, mu, moment_Sigma) -> torch.Tensor:
+        """(N, 2, 2) covariance of the isotropic, constant or structure kind (before the uninformative override)."""
+        eye = torch.eye(2, dtype=C.dtype, device=C.device).expand(C.shape[0], 2, 2)
+        if self.kind == "isotropic":
+            return 0.5 * (moment_Sigma[:, 0, 0] + moment_Sigma[:, 1, 1])[:, None, None] * eye
+        if self.kind == "constant":
+            return eye.clone()
+        if not C.shape[0]:
+            return C.new_zeros(0, 2, 2)
+        finite = torch.isfinite(C) if valid is None else (valid & torch.isfinite(C))
+        Sigma = structure_covariance(
+            torch.where(finite, C, torch.zeros_like(C)), mu, window=self.structure_window, scale=self.structure_scale,
+            eig_min=self.eig_min, eig_max=self.eig_max, valid=finite,
+        )
+        return Sigma * (self.cell_size**2) if self.cell_size != 1.0 else Sigma
 
     def options(self) -> dict:
         """The settings as a plain dict (for YAML / run.json)."""

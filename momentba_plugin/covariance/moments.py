@@ -5,27 +5,39 @@ about the match, eigenvalues clamped.
     P(x)  = exp(C(x)/tau) G(x) / sum_Omega exp(C/tau) G        (masked cells: P = 0)
     Sigma = clamp_eig( sum_Omega P(x) (x - mu)(x - mu)^T )     (px^2)
 
-Evaluation, in one pass over the maps: E = exp(C/tau - s) with a per-map shift s = max(C)/tau when
-C/tau could overflow (the shift cancels in P, so it is exact and detached); the window is separable,
-G = g_x(x) g_y(y), so every moment is one batched product  M_ab = sum_yx g_y dy^a E g_x dx^b
-(a, b in 0..2) — two small `bmm`s, no (N, H, W) temporaries besides E. Each g is normalised to 1 at
-the grid point nearest mu (also exact, it cancels) so a mu outside the map does not underflow.
+Evaluation, in three passes over the (N, H, W) maps besides the argmax:
+  1. E = exp(C/tau - max C/tau): one fused scale-and-shift (`torch.add` with alpha), then `exp_` in
+     place; the shift cancels in P, so it is exact, and keeps every E in (0, 1].
+  2. masked cells set to -inf before the exp (only when a mask is given).
+  3. every moment in two batched products: the window is separable, G = g_x(x) g_y(y), so
+     M_ab = sum_y g_y dy^a (sum_x E g_x dx^b)  (a, b in 0..2), contracted over rows first
+     (B_y (N, 3, H) @ E, then @ B_x (N, W, 3)), which is the cheaper order for MKL on CPU.
+Each g is normalised to 1 at the grid point nearest mu (exact, it cancels) so a mu outside the map
+does not underflow. Rare maps (NaN, empty, possibly flat) are handled on the side, never in the
+main passes.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from momentba_plugin.covariance import checks
 from momentba_plugin.covariance.flags import CovFlag
+from momentba_plugin.covariance.peak import argmax_2d
 from momentba_plugin.covariance.spectral import clamp_eigenvalues
 
-#: a map is FLAT when mean_valid exp((C - max C)/tau) >= 1 - FLAT_TOL (response varies by < ~1e-6 tau)
+#: a map is FLAT when its valid cells span less than FLAT_TOL * tau in response (E >= 1 - 1e-6 everywhere)
 FLAT_TOL = 1e-6
-#: |max C / tau| up to which exp(C/tau) is evaluated without a per-map shift (float32 overflows at 88)
-_UNSHIFTED_LIMIT = {torch.float32: 30.0, torch.float64: 300.0}
+#: exp(logit) is clamped from below at E_floor = tiny * exp(_FLOOR_MARGIN) (about 1e-30 in float32): a
+#: subnormal E, or a subnormal product with the window in the moments, costs ~20x more on x86
+_FLOOR_MARGIN = 18.0
+#: sampling stride (cells) of the cheap test that picks the maps which may be flat
+_FLAT_PROBE_STRIDE = 8
+#: CovFlag bit of each column of the flag matrix in `window_moments`
+_FLAG_BITS = torch.tensor([CovFlag.FLAT, CovFlag.NAN, CovFlag.EMPTY, CovFlag.UNDERFLOW, CovFlag.CLAMPED_MAX], dtype=torch.int32)
 
 
 @dataclass
@@ -39,11 +51,6 @@ class MomentResult:
     flags: torch.Tensor  #: (N,) int32, CovFlag bits
     entropy: torch.Tensor | None = None  #: (N,) H(P) in nats (log #valid cells for NAN/EMPTY/UNDERFLOW maps)
     P: torch.Tensor | None = None  #: (N, H, W) the normalised distribution
-
-
-def masked_response(response: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
-    """The response with cells outside `valid` set to -inf (probability 0, never the argmax)."""
-    return response if valid is None else torch.where(valid, response, float("-inf"))
 
 
 def moment_covariance(
@@ -74,15 +81,23 @@ def moment_covariance(
     """
     response, valid = checks.response_maps(response, valid)
     mu = checks.points("mu", mu, response.shape[0], response)
-    C = masked_response(response, valid)
-    cmax = C.detach().flatten(1).amax(1) if C.shape[0] else C.new_zeros(0)
+    _, cmax = argmax_2d(response, valid)
     res = window_moments(
-        C, mu, cmax, valid,
+        response, mu, cmax, valid,
         tau=checks.positive("tau", tau), sigma_w=checks.positive("sigma_w", sigma_w),
         eig_bounds=checks.eig_bounds(eig_min, eig_max), cell_size=checks.positive("cell_size", cell_size),
         want_entropy=return_entropy, want_P=return_P,
     )
     return res if (return_details or return_entropy or return_P) else res.Sigma
+
+
+def outside_to_neg_inf(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """x with the cells outside `valid` set to -inf (in place, through numpy, when x is a CPU buffer
+    that autograd does not track: about 3x faster than torch's masked_fill_ there)."""
+    if x.requires_grad or x.device.type != "cpu":
+        return torch.where(valid, x, float("-inf"))
+    np.copyto(x.numpy(), -np.inf, where=~valid.numpy())
+    return x
 
 
 def window_moments(
@@ -100,14 +115,15 @@ def window_moments(
 ) -> MomentResult:
     """Core of `moment_covariance` on checked arguments.
 
-    C: (N, H, W) with masked cells already -inf; cmax: (N,) its (detached) max per map, which the
-    caller usually has from the argmax step. See `moment_covariance` for the rest.
+    C: (N, H, W) response (cells outside `valid` may hold anything); cmax: (N,) its detached
+    maximum over the valid cells (`peak.argmax_2d`, which the caller has from the peak step). See
+    `moment_covariance` for the rest.
     """
     N, H, W = C.shape
     eig_min, eig_max = eig_bounds
-    dtype = C.dtype
+    dtype, device = C.dtype, C.device
 
-    # Maps that cannot be evaluated: a NaN/+inf (max propagates it) or no usable cell at all.
+    # Maps that cannot be evaluated: a NaN/+inf in a valid cell, or no valid cell at all.
     nan_rows = torch.isnan(cmax) | (cmax == math.inf)
     empty_rows = cmax == -math.inf
     bad = nan_rows | empty_rows
@@ -115,68 +131,97 @@ def window_moments(
         C = C.masked_fill(bad[:, None, None], 0.0)
         cmax = cmax.masked_fill(bad, 0.0)
 
-    # E = exp(C/tau - shift), shift only when needed (exact: it cancels in P).
-    # (in place after the one allocation: the scalar multiply's backward does not need its output)
-    logits = C * (1.0 / tau)
-    top = cmax * (1.0 / tau)
-    if N and float(top.abs().max()) > _UNSHIFTED_LIMIT.get(dtype, 30.0):
-        shift = top
-        logits.sub_(shift[:, None, None])
-    else:
-        shift = torch.zeros_like(top)
+    # E = exp(C/tau - cmax/tau) in [E_floor, 1]; 0 outside valid. (In place after the one allocation:
+    # neither the add's nor the clamp's backward needs its output.)
+    inv_tau = 1.0 / tau
+    floor = logit_floor(dtype)
+    logits = torch.add((cmax * -inv_tau)[:, None, None], C, alpha=inv_tau).clamp_(min=floor)
+    if valid is not None:
+        logits = outside_to_neg_inf(logits, valid)
     E = logits.exp() if want_entropy else logits.exp_()
 
-    # Separable window factors; dx, dy in full-resolution pixels, normalised to 1 nearest mu.
-    dx = (torch.arange(W, dtype=dtype, device=C.device) - mu[:, 0:1]) * cell_size  # (N, W)
-    dy = (torch.arange(H, dtype=dtype, device=C.device) - mu[:, 1:2]) * cell_size  # (N, H)
-    dx2, dy2 = dx * dx, dy * dy
-    dx2_min = dx2.detach().amin(1, keepdim=True)
-    dy2_min = dy2.detach().amin(1, keepdim=True)
+    # Separable window: rows g_a of B (N, 2, 3, K), axis 0 = x (columns), 1 = y (rows), K = max(W, H).
     inv2s2 = 1.0 / (2.0 * sigma_w * sigma_w)
-    gx = torch.exp((dx2_min - dx2) * inv2s2)
-    gy = torch.exp((dy2_min - dy2) * inv2s2)
-    Bx = torch.stack([gx, gx * dx, gx * dx2, torch.ones_like(gx)], -1)  # (N, W, 4)
-    By = torch.stack([gy, gy * dy, gy * dy2, torch.ones_like(gy)], 1)  # (N, 4, H)
-    M = torch.bmm(By, torch.bmm(E, Bx))  # (N, 4, 4): M[a, b] = sum g_y dy^a E g_x dx^b
+    B, d2_near = window_basis(mu, (W, H), cell_size, inv2s2)
+    By, Bx = B[:, 1, :, :H], B[:, 0, :, :W]
+    M = torch.bmm(torch.bmm(By, E), Bx.transpose(1, 2))  # (N, 3, 3): M[a, b] = sum g_y dy^a E g_x dx^b
 
     Z = M[:, 0, 0]
-    underflow = ~(torch.isfinite(Z) & (Z > torch.finfo(dtype).tiny)) & ~bad
-    count = (torch.count_nonzero(valid.view(N, -1), dim=1).to(dtype) if valid is not None else torch.full_like(Z, H * W))
-    e_top = torch.exp(top - shift)  # E at the maximum cell
-    flat = (M[:, 3, 3] >= count * e_top * (1.0 - FLAT_TOL)) & ~bad
+    underflow = ~(Z > math.exp(floor) * H * W) & ~bad  # no more mass than floored cells make (or NaN)
+    flat = flat_maps(C, E, cmax, valid, tau) & ~bad & ~underflow
     broken = bad | underflow  # no distribution at all
     uninformative = broken | flat  # flat: a distribution, but the window alone shaped it
-    Zs = torch.where(broken, torch.ones_like(Z), Z)
+    Zs = Z.masked_fill(broken, 1.0)
 
-    sxx, syy, sxy = M[:, 0, 2] / Zs, M[:, 2, 0] / Zs, M[:, 1, 1] / Zs
-    raw = torch.stack([sxx, sxy, sxy, syy], -1).view(N, 2, 2)
+    moments = M.reshape(N, 9) / Zs[:, None]  # flat index 3a + b
+    raw = moments[:, (2, 4, 4, 6)].reshape(N, 2, 2)  # [[xx, xy], [xy, yy]]
     Sigma, eig = clamp_eigenvalues(raw, eig_min, eig_max)
-    big = eig_max * torch.eye(2, dtype=dtype, device=C.device)
-    Sigma = torch.where(uninformative[:, None, None], big, Sigma)
-    eig = torch.where(uninformative[:, None], torch.full_like(eig, eig_max), eig)
+    Sigma = torch.where(uninformative[:, None, None], eig_max * torch.eye(2, dtype=dtype, device=device), Sigma)
+    eig = eig.masked_fill(uninformative[:, None], eig_max)
 
-    flags = (
-        flat.int() * int(CovFlag.FLAT)
-        | nan_rows.int() * int(CovFlag.NAN)
-        | empty_rows.int() * int(CovFlag.EMPTY)
-        | underflow.int() * int(CovFlag.UNDERFLOW)
-        | (eig[:, 0] >= eig_max).int() * int(CovFlag.CLAMPED_MAX)
-    ).to(torch.int32)
-    res = MomentResult(
-        Sigma=Sigma, eigvals=eig, raw=raw,
-        mean_offset=torch.stack([M[:, 0, 1] / Zs, M[:, 1, 0] / Zs], -1), flags=flags,
-    )
+    bits = torch.stack([flat, nan_rows, empty_rows, underflow, eig[:, 0] >= eig_max], 1)
+    flags = (bits.to(torch.int32) * _FLAG_BITS.to(device)).sum(1, dtype=torch.int32)
+    res = MomentResult(Sigma=Sigma, eigvals=eig, raw=raw, mean_offset=moments[:, 1:4:2], flags=flags)
 
+    if want_entropy or want_P:
+        count = (valid.reshape(N, -1).sum(1).to(dtype) if valid is not None else torch.full_like(Z, H * W)).clamp(min=1.0)
     if want_entropy:
         # H = log Z - sum P log w, log w = logits + log g_x + log g_y  (all unnormalised, shifted)
         EA = E * torch.where(E > 0, logits, torch.zeros_like(logits))
-        SA = torch.einsum("nh,nhw,nw->n", gy, EA, gx)
-        H_ent = torch.log(Zs) - SA / Zs + ((sxx - dx2_min[:, 0]) + (syy - dy2_min[:, 0])) * inv2s2
-        res.entropy = torch.where(broken, torch.log(count.clamp(min=1.0)), H_ent)
+        SA = torch.einsum("nh,nhw,nw->n", By[:, 0], EA, Bx[:, 0])
+        H_ent = torch.log(Zs) - SA / Zs + (moments[:, 2] + moments[:, 6] - d2_near.sum(1)) * inv2s2
+        res.entropy = torch.where(broken, torch.log(count), H_ent)
     if want_P:
-        P = E * gy[:, :, None] * gx[:, None, :] / Zs[:, None, None]
+        P = E * By[:, 0, :, None] * Bx[:, 0, None, :] / Zs[:, None, None]
         if bool(broken.any()):
-            uniform = (valid.to(dtype) if valid is not None else torch.ones_like(E)) / count.clamp(min=1.0)[:, None, None]
+            uniform = (valid.to(dtype) if valid is not None else torch.ones_like(E)) / count[:, None, None]
             P = torch.where(broken[:, None, None], uniform, P)
         res.P = P
     return res
+
+
+def logit_floor(dtype: torch.dtype) -> float:
+    """Smallest logit C/tau - max C/tau evaluated: log(tiny) + _FLOOR_MARGIN (about -69 in float32, -690
+    in float64). Cells below it weigh E_floor instead of less; their share of any moment is below
+    H W E_floor / Z (< 1e-25 for a 41x41 map whose peak lies in the window)."""
+    return math.log(torch.finfo(dtype).tiny) + _FLOOR_MARGIN
+
+
+def window_basis(mu: torch.Tensor, size: tuple[int, int], cell_size: float, inv2s2: float):
+    """The separable window's factors for both axes: B (N, 2, 3, K) with rows (g, g d, g d^2) along
+    x (axis 0, first W cells valid) and y (axis 1, first H), K = max(W, H); d = (cell - mu) * cell_size
+    in full-resolution px, g = exp((d_near^2 - d^2) / (2 sigma_w^2)), 1 at the grid cell nearest mu.
+    Also d_near^2 (N, 2). mu: (N, 2) (x, y) cells; size: (W, H)."""
+    K = max(size)
+    last = torch.tensor(size, dtype=mu.dtype, device=mu.device) - 1.0
+    mu_d = mu.detach()
+    d2_near = ((torch.minimum(mu_d.round().clamp(min=0.0), last) - mu_d) * cell_size) ** 2
+    d = torch.arange(K, dtype=mu.dtype, device=mu.device) - mu[:, :, None]  # (N, 2, K)
+    if cell_size != 1.0:
+        d = d * cell_size
+    g = torch.addcmul(d2_near[:, :, None] * inv2s2, d, d, value=-inv2s2).exp_()
+    gd = g * d
+    return torch.stack([g, gd, gd * d], 2), d2_near
+
+
+def flat_maps(C: torch.Tensor, E: torch.Tensor, cmax: torch.Tensor, valid: torch.Tensor | None, tau: float) -> torch.Tensor:
+    """(N,) bool: the valid cells of the map span less than FLAT_TOL * tau (no information in it).
+
+    A flat map has E ~ 1 at every valid cell, so a coarse probe (every `_FLAT_PROBE_STRIDE`-th
+    row and column) rules out almost every textured map for the cost of a few small ops; only the
+    maps that pass it are checked exactly, on C.
+    """
+    N = C.shape[0]
+    s = _FLAT_PROBE_STRIDE
+    probe = E.detach()[:, ::s, ::s]
+    if valid is not None:
+        probe = probe.masked_fill(~valid[:, ::s, ::s], 1.0)
+    maybe = probe.reshape(N, -1).amin(1) >= 1.0 - 1e-3
+    flat = torch.zeros_like(maybe)
+    if bool(maybe.any()):
+        rows = maybe.nonzero()[:, 0]
+        Cr = C.detach()[rows].reshape(len(rows), -1)
+        if valid is not None:
+            Cr = torch.where(valid[rows].reshape(len(rows), -1), Cr, cmax[rows, None])
+        flat[rows] = (cmax[rows] - Cr.amin(1)) < FLAT_TOL * tau
+    return flat

@@ -7,81 +7,111 @@ decouple into
     b = sum(u f) / 6,   c = sum(v f) / 6,   e = sum(u v f) / 4,
     d = sum(u^2 f) / 2 - sum(f) / 3,   g = sum(v^2 f) / 2 - sum(f) / 3,
 
-so the fit is exact for a sampled quadratic. The peak offset is the Newton step -H^-1 (b, c) with
-H = [[2d, e], [e, 2g]] when H is negative definite; otherwise (a ridge or a saddle) each axis with
-negative curvature gets its 1-D step -b/(2d) (resp. -c/(2g)) and the other none. The offset is
-clamped to +-0.5 cell per axis. An argmax on the map edge or beside a masked cell has no 3x3
-neighbourhood: it stays at the integer cell and is flagged BORDER_PEAK.
+(one (9, 5) matrix product for all maps), so the fit is exact for a sampled quadratic. The peak
+offset is the Newton step -H^-1 (b, c) with H = [[2d, e], [e, 2g]] when H is negative definite;
+otherwise (a ridge or a saddle) each axis with negative curvature gets its 1-D step -b/(2d)
+(resp. -c/(2g)) and the other none. The offset is clamped to +-0.5 cell per axis. An argmax on the
+map edge or beside a masked cell has no 3x3 neighbourhood: it stays at the integer cell and is
+flagged BORDER_PEAK.
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from momentba_plugin.covariance.flags import CovFlag
 
-_U = torch.tensor([-1.0, 0.0, 1.0])
+
+def _fit_matrix() -> torch.Tensor:
+    """(9, 5) matrix taking the row-major 3x3 values f[v, u] to the fit coefficients (b, c, e, d, g)."""
+    v, u = np.mgrid[-1:2, -1:2].reshape(2, 9).astype(np.float64)
+    return torch.from_numpy(np.stack([u / 6, v / 6, u * v / 4, u * u / 2 - 1 / 3, v * v / 2 - 1 / 3], 1))
 
 
-def argmax_2d(C: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Max value (N,) and its (ix, iy) integer cell, long (N,), of maps C (N, H, W). NaN wins (propagates).
+_FIT = _fit_matrix()
 
-    Row maxima first (a vectorised `amax`), then the argmax within the winning row: cheaper on CPU
-    than an argmax over the flattened map.
+
+def flat_argmax(C: torch.Tensor) -> torch.Tensor:
+    """(N,) int64 flat index (row-major) of the maximum of each map C (N, H, W); the first NaN wins.
+
+    On CPU this is numpy's argmax (a single SIMD pass, about 3x faster than torch's on this kind of
+    array); elsewhere torch's.
     """
     C = C.detach()
-    peak, iy = C.amax(2).max(1)
-    ix = C[torch.arange(C.shape[0], device=C.device), iy].argmax(1)
-    return peak, ix, iy
+    N = C.shape[0]
+    if C.device.type == "cpu" and C.dtype in (torch.float32, torch.float64) and N and C[0].numel():
+        return torch.from_numpy(np.argmax(C.reshape(N, -1).numpy(), axis=1))
+    return C.reshape(N, -1).argmax(1)
 
 
-def subpixel_offset(C: torch.Tensor, ix: torch.Tensor, iy: torch.Tensor,
+def argmax_2d(C: torch.Tensor, valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flat index (N,) int64 of the maximum over the valid cells of maps C (N, H, W), and that
+    maximum (N,) (detached; NaN / +inf where a valid cell holds one, -inf where no cell is valid).
+
+    Cells outside `valid` may hold anything (NaN included). The argmax is taken over the whole map
+    first; only maps whose winner lies outside `valid` (rare: an NCC map holds 0 there) are
+    searched again with those cells at -inf. That is exact: a maximum of the whole map that is a
+    valid cell is also the first maximum of the valid cells.
+    """
+    N = C.shape[0]
+    C = C.detach()
+    idx = flat_argmax(C)
+    peak = C.reshape(N, -1).gather(1, idx[:, None])[:, 0]
+    if valid is not None and N:
+        redo = ~valid.reshape(N, -1).gather(1, idx[:, None])[:, 0]
+        if bool(redo.any()):
+            rows = redo.nonzero()[:, 0]
+            masked = torch.where(valid[rows], C[rows], float("-inf")).reshape(len(rows), -1)
+            idx[rows] = flat_argmax(masked[:, None])
+            peak[rows] = masked.gather(1, idx[rows, None])[:, 0]
+    return idx, peak
+
+
+def subpixel_offset(C: torch.Tensor, idx: torch.Tensor,
                     valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Quadratic-fit offset (N, 2) (x, y) in cells, in [-0.5, 0.5], and the BORDER_PEAK bool (N,).
+    """Quadratic-fit offset (N, 2) (x, y) in cells, in [-0.5, 0.5], and the BORDER_PEAK bool (N,),
+    around the flat argmax indices idx (N,) of maps C (N, H, W).
 
-    C: (N, H, W) finite at the 3x3 neighbourhoods used (masked cells may be -inf: those maps are
-    flagged, their offset is 0). Differentiable in C.
+    Cells outside `valid` or non-finite in the 3x3 neighbourhood make the map a border peak with
+    offset 0. Differentiable in C.
     """
     N, H, W = C.shape
-    border = (ix == 0) | (ix == W - 1) | (iy == 0) | (iy == H - 1)
-    cx = ix.clamp(1, max(W - 2, 1))
-    cy = iy.clamp(1, max(H - 2, 1))
-    u = torch.arange(-1, 2, device=C.device)
-    offsets = (u[:, None] * W + u[None, :]).flatten()  # 3x3 neighbourhood in flat cells, row-major
-    flat_idx = ((cy * W + cx)[:, None] + offsets).clamp(0, H * W - 1)  # (N, 9)
-    f = torch.gather(C.flatten(1), 1, flat_idx).view(N, 3, 3)  # f[v, u]
+    ij = torch.stack([idx % W, idx // W], 1)  # (N, 2) integer (x, y)
+    last = torch.tensor([W - 1, H - 1], device=C.device)
+    border = ~((ij > 0) & (ij < last)).all(1)  # also every map narrower than 3 cells
+    centre = torch.minimum(ij.clamp(min=1), (last - 1).clamp(min=1))
+    flat_idx = ((centre[:, 1] * W + centre[:, 0])[:, None] + _neighbour_offsets(W, C.device)).clamp(0, H * W - 1)
+    f = torch.gather(C.reshape(N, -1), 1, flat_idx)  # (N, 9) row-major 3x3
     if valid is not None:
-        border = border | ~torch.gather(valid.flatten(1), 1, flat_idx).all(1)
-    if W < 3 or H < 3:
-        border = torch.ones_like(border)
-    f = torch.where(border[:, None, None] | ~torch.isfinite(f), torch.zeros_like(f), f)
+        border |= ~torch.gather(valid.reshape(N, -1), 1, flat_idx).all(1)
+    border |= ~torch.isfinite(f.sum(1))  # a NaN / inf among the nine
+    f = f.masked_fill(border[:, None], 0.0)
 
-    uu = _U.to(C)
-    s0 = f.sum((1, 2))
-    b = (f * uu[None, None, :]).sum((1, 2)) / 6.0
-    c = (f * uu[None, :, None]).sum((1, 2)) / 6.0
-    e = (f * uu[None, :, None] * uu[None, None, :]).sum((1, 2)) / 4.0
-    d = (f * (uu * uu)[None, None, :]).sum((1, 2)) / 2.0 - s0 / 3.0
-    g = (f * (uu * uu)[None, :, None]).sum((1, 2)) / 2.0 - s0 / 3.0
-
-    det = 4.0 * d * g - e * e
-    peak2d = (d < 0) & (det > 0)
-    det_s = torch.where(peak2d, det, torch.ones_like(det))
-    ox2 = -(2.0 * g * b - e * c) / det_s
-    oy2 = -(2.0 * d * c - e * b) / det_s
-    ox1 = torch.where(d < 0, -b / (2.0 * torch.where(d < 0, d, -torch.ones_like(d))), torch.zeros_like(d))
-    oy1 = torch.where(g < 0, -c / (2.0 * torch.where(g < 0, g, -torch.ones_like(g))), torch.zeros_like(g))
-    off = torch.stack([torch.where(peak2d, ox2, ox1), torch.where(peak2d, oy2, oy1)], -1).clamp(-0.5, 0.5)
-    off = torch.where(border[:, None], torch.zeros_like(off), off)
+    coef = f @ _FIT.to(f)
+    slope, e, curv = coef[:, 0:2], coef[:, 2:3], coef[:, 3:5]  # (b, c), e, (d, g)
+    det = 4.0 * curv.prod(1, keepdim=True) - e * e
+    peak2d = (curv[:, 0:1] < 0) & (det > 0)
+    newton = (e * slope.flip(1) - 2.0 * curv.flip(1) * slope) / det.masked_fill(~peak2d, 1.0)  # -H^-1 (b, c)
+    convex = curv >= 0
+    axis_step = (slope / (-2.0 * curv.masked_fill(convex, -1.0))).masked_fill(convex, 0.0)  # -b / 2d, -c / 2g
+    off = torch.where(peak2d, newton, axis_step).clamp(-0.5, 0.5)  # border maps have f = 0, hence offset 0
     return off, border
 
 
-def subpixel_peak(C: torch.Tensor, valid: torch.Tensor | None = None):
-    """Sub-pixel maximum of maps C (N, H, W) (masked cells already -inf).
+def _neighbour_offsets(W: int, device) -> torch.Tensor:
+    """(9,) flat offsets of the row-major 3x3 neighbourhood in a map of width W."""
+    u = torch.arange(-1, 2, device=device)
+    return (u[:, None] * W + u[None, :]).flatten()
 
-    Returns (mu (N, 2) in map cells, x = column, y = row; peak value (N,); flags (N,) int32 with
-    BORDER_PEAK). mu is differentiable in C through the fit.
+
+def subpixel_peak(C: torch.Tensor, valid: torch.Tensor | None = None):
+    """Sub-pixel maximum of maps C (N, H, W) over the cells of `valid` (others may hold anything).
+
+    Returns (mu (N, 2) in map cells, x = column, y = row; peak value (N,), -inf where no cell is
+    valid; flags (N,) int32 with BORDER_PEAK). mu is differentiable in C through the fit.
     """
-    peak, ix, iy = argmax_2d(C)
-    off, border = subpixel_offset(C, ix, iy, valid)
-    mu = torch.stack([ix, iy], -1).to(C.dtype) + off
-    return mu, peak, border.int().to(torch.int32) * int(CovFlag.BORDER_PEAK)
+    idx, peak = argmax_2d(C, valid)
+    off, border = subpixel_offset(C, idx, valid)
+    W = C.shape[2]
+    mu = torch.stack([idx % W, idx // W], -1).to(C.dtype) + off
+    return mu, peak, border.to(torch.int32) * int(CovFlag.BORDER_PEAK)
