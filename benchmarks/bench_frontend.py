@@ -1,17 +1,19 @@
 """Front-end speed at 640x480 with 1000 keypoints, per stage, beside ORB and OpenCV LK.
 
-    .venv/bin/python benchmarks/bench_frontend.py [--repeat 10] [--threads 2]
+    .venv/bin/python benchmarks/bench_frontend.py [--repeat 10] [--threads 1]
 
 A VO-like loop over a pair sequence: each frame is new (prepared once), the previous one is cached.
 Stages of SimilarityTracker.track (tracker.last_timings): network/pyramid of the new frame
 ("prepare"), coarse-level searches, final 41x41 correlation maps, covariance (moments), reverse
-check; detection (score map + NMS + grid) is timed separately, as the VO runs it on keyframes only.
-"full step" = prepare + coarse + correlation + covariance + fb. Medians over --repeat frames.
-Images: blurred-noise texture (so 1000 keypoints exist), shifted 3 px per frame.
+check, finish (validity gates, output arrays); detection (score map + NMS + grid) is timed
+separately, as the VO runs it on keyframes only. "full step" = the sum of those stages. Medians over
+--repeat frames. Images: blurred-noise texture (so 1000 keypoints exist), shifted 3 px per frame.
+Other jobs share the cores: the load average is printed before and after; compare rows of one run.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import cv2
@@ -20,7 +22,7 @@ import torch
 
 from momentba_plugin.frontend import make_frontend
 
-STAGES = ("prepare", "coarse", "correlation", "covariance", "fb")
+STAGES = ("prepare", "coarse", "correlation", "covariance", "fb", "finish")
 
 
 def frames(n, h=480, w=640, seed=0):
@@ -67,22 +69,24 @@ def bench_classic(kind, imgs, n):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--repeat", type=int, default=10)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1)
     p.add_argument("--features", type=int, default=1000)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     imgs = frames(args.repeat + 2)
     kps = make_frontend("ncc", args.features).detect(imgs[0])
-    print(f"640x480, {len(kps)} keypoints, torch threads {args.threads}, medians of {args.repeat} frames (ms)\n")
-    print("| front-end | network/pyramid | coarse | correlation | covariance | fb check | full step | detection |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print(f"640x480, {len(kps)} keypoints, torch threads {args.threads}, medians of {args.repeat} frames (ms); "
+          f"load average {os.getloadavg()[0]:.2f}\n")
+    print("| front-end | network/pyramid | coarse | correlation | covariance | fb check | finish | full step | detection |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for kind in ("learned", "ncc"):
         m = bench_similarity(kind, imgs, kps, args.threads)
         print(f"| {kind} | {m['prepare']:.1f} | {m['coarse']:.1f} | {m['correlation']:.1f} | {m['covariance']:.1f} "
-              f"| {m['fb']:.1f} | **{m['full']:.1f}** | {m['detect']:.1f} |", flush=True)
+              f"| {m['fb']:.1f} | {m['finish']:.1f} | **{m['full']:.1f}** | {m['detect']:.1f} |", flush=True)
     for kind in ("orb", "lk"):
         m = bench_classic(kind, imgs, args.features)
-        print(f"| {kind} ({m['n']} kps) | - | - | - | - | - | **{m['full']:.1f}** | {m['detect']:.1f} |", flush=True)
+        print(f"| {kind} ({m['n']} kps) | - | - | - | - | - | - | **{m['full']:.1f}** | {m['detect']:.1f} |", flush=True)
+    print(f"\nload average after: {os.getloadavg()[0]:.2f}")
     print("\nfull step: learned/ncc = network or pyramid of the new frame + all searches + covariance + reverse check;"
           " orb = detect + describe + match; lk = forward + backward LK.")
 

@@ -7,8 +7,10 @@ map is measured in; cell (x, y) of a (2R+1, 2R+1) map is the image position
 The descriptor map has stride s (cell (j, i) is image pixel (s*i, s*j)). Correlating with a bilinearly
 interpolated descriptor equals bilinearly interpolating the correlation, so each window is correlated
 at the map's own cells (about (2R/s + 2)^2 of them) and then interpolated to the 2R+1 image positions
-per axis with two small matrix products. The same code serves inference (numpy, `np.take` is the
-fastest gather on CPU) and training (torch, differentiable in both descriptor sets).
+per axis with two small matrix products. `make_windows` + `correlate` serve training (torch,
+differentiable in both descriptor sets) and numpy; `correlate_windows` is the same computation for
+inference, with the windows cut in one copy from a padded map (`windows.PaddedMap`) and the
+interpolation weights looked up by the window's phase (they depend on origin mod stride only).
 """
 from __future__ import annotations
 
@@ -16,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+
+from momentba_plugin.frontend.windows import PaddedMap
 
 
 @dataclass
@@ -82,6 +86,28 @@ def correlate(desc_flat, ref_desc, windows: Windows):
     gathered = np.take(desc_flat, windows.index.reshape(-1), axis=0).reshape(n, c * c, -1)
     coarse = np.matmul(gathered, ref_desc[:, :, None]).reshape(n, c, c)
     return windows.wy @ coarse @ windows.wx.transpose(0, 2, 1)
+
+
+def correlate_windows(desc_map: PaddedMap, ref_desc: np.ndarray, centres, radius: int, stride: int, image_shape):
+    """`correlate(desc, ref_desc, make_windows(centres, radius, stride, ...))` for inference.
+
+    desc_map: PaddedMap(mode 'edge') of the descriptor map (h, w, D) float32; ref_desc (N, D) float32.
+    Returns (response (N, S, S) float32, valid (N, S, S) bool), S = 2 radius + 1."""
+    centres = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
+    n, d = ref_desc.shape
+    origin = np.rint(centres).astype(np.int64)
+    cells = int(np.ceil(2 * radius / stride)) + 2
+    start = np.floor_divide(origin - radius, stride)  # (N, 2) first map cell (x, y), as in _axis_weights
+    blocks = desc_map.windows(start, cells)  # (N, c, c, D)
+    coarse = np.matmul(blocks.reshape(n, cells * cells, d), ref_desc[:, :, None]).reshape(n, cells, cells)
+    offsets = np.arange(-radius, radius + 1)
+    table = _axis_weights(np.arange(stride) + radius, offsets, stride, cells, 1, 1)[1]  # (stride, S, c) by phase
+    phase = origin - radius - stride * start  # (N, 2) in [0, stride)
+    resp = table[phase[:, 1]] @ coarse @ table[phase[:, 0]].transpose(0, 2, 1)
+    H, W = int(image_shape[0]), int(image_shape[1])
+    pos_x, pos_y = origin[:, 0:1] + offsets, origin[:, 1:2] + offsets
+    in_x, in_y = (pos_x >= 0) & (pos_x <= W - 1), (pos_y >= 0) & (pos_y <= H - 1)
+    return resp, in_y[:, :, None] & in_x[:, None, :]
 
 
 def bilinear_sample(flat, points, stride: int, map_shape, base=0):

@@ -15,9 +15,10 @@ import torch
 import yaml
 
 from momentba_plugin.errors import ConfigError
-from momentba_plugin.frontend.correlation import correlate, make_windows, sample_descriptors
+from momentba_plugin.frontend.correlation import correlate_windows, sample_descriptors
 from momentba_plugin.frontend.network import STRIDE, DescriptorNet, NetworkConfig, channels_last_unit
 from momentba_plugin.frontend.pyramid import build_pyramid
+from momentba_plugin.frontend.windows import PaddedMap
 
 WEIGHTS_FILE = "descriptor_net.pt"
 CONFIG_FILE = "descriptor_net.yaml"
@@ -52,6 +53,11 @@ class LearnedLevel:
     map_shape: tuple
     image_shape: tuple
     score: np.ndarray  #: (h, w) sigmoid keypoint score (computed on level 0 only; others empty)
+    padded: PaddedMap = None  #: the descriptors as an (h, w, D) map to cut windows from
+
+    def __post_init__(self):
+        if self.padded is None:
+            self.padded = PaddedMap(self.desc.reshape(tuple(self.map_shape) + (-1,)), "edge")
 
 
 class LearnedSimilarity:
@@ -60,13 +66,11 @@ class LearnedSimilarity:
     name = "learned"
     default_min_score = 0.5  #: minimum descriptor cosine at the peak
 
-    def __init__(self, weights=None, threads: int = 2):
+    def __init__(self, weights=None):
         self.net, self.meta = load_network(weights)
         self.default_tau = float(self.meta["tau"])
-        self.threads = int(threads)
 
     def prepare(self, grey, levels: int):
-        torch.set_num_threads(self.threads)
         out = []
         with torch.inference_mode():
             for i, img in enumerate(build_pyramid(grey, levels)):
@@ -80,10 +84,9 @@ class LearnedSimilarity:
 
     def responses(self, ref, cur, level, ref_points, centres, radius):
         r, c = ref[level], cur[level]
-        ref_desc = sample_descriptors(r.desc, ref_points, STRIDE, r.map_shape)
-        win = make_windows(centres, radius, STRIDE, c.map_shape, c.image_shape)
-        resp = correlate(c.desc, ref_desc.astype(np.float32), win)
-        return torch.from_numpy(np.ascontiguousarray(resp, dtype=np.float32)), torch.from_numpy(win.valid)
+        ref_desc = sample_descriptors(r.desc, ref_points, STRIDE, r.map_shape).astype(np.float32)
+        resp, valid = correlate_windows(c.padded, ref_desc, centres, radius, STRIDE, c.image_shape)
+        return torch.from_numpy(np.ascontiguousarray(resp, dtype=np.float32)), torch.from_numpy(valid)
 
     def detection_score(self, prepared, texture):
         """(score map at 1/2 resolution, stride 2): the score head's reliability (sigmoid) times the

@@ -10,8 +10,8 @@ bilinearly at the sub-pixel reference point) with the current-image patch centre
 (OpenCV's TM_CCOEFF_NORMED). As the template is made zero-mean and unit-norm, the numerator is a
 plain correlation with I, one depthwise convolution for all N maps (each search region with its own
 template); the denominator depends on the current image only, so `NccImage` computes it once per
-image for every pixel (float64 integral images) and a map gathers its window of it. All windows are
-cut from padded copies of the image (no per-cell index arithmetic); no loop over keypoints.
+image for every pixel (float64 box sums) and a map gathers its window of it. All windows are cut
+from padded copies of the image (`windows.PaddedMap`); no loop over keypoints.
 A cell whose patch leaves the current image is invalid (valid = False, value 0); a reference patch
 that leaves the reference image makes the whole map invalid; a textureless patch or window gives 0
 (a flat map, which the covariance step flags FLAT).
@@ -25,10 +25,10 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
-from numpy.lib.stride_tricks import sliding_window_view
 
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.image import to_grey_float32
+from momentba_plugin.frontend.windows import PaddedMap
 
 #: patch energy (intensity^2 in [0, 1] units, summed over the patch) below which a patch counts as textureless
 _MIN_ENERGY = 1e-10
@@ -56,32 +56,6 @@ def _radius(name: str, value) -> int:
     return r
 
 
-class PaddedImage:
-    """A 2-D array with a border of `pad` px on each side, grown on demand, to cut (N, s, s) windows
-    from. mode 'edge': the border repeats the edge pixels (a window equals indexing with clipped
-    coordinates); 'zero': the border is 0."""
-
-    def __init__(self, array: np.ndarray, mode: str):
-        self.array = array
-        self.mode = mode
-        self.pad = -1
-        self.padded = array
-
-    def windows(self, origin: np.ndarray, size: int) -> np.ndarray:
-        """(N, size, size) copies of the array at rows origin[:, 1] + [0, size), columns origin[:, 0]
-        + [0, size) (origin (N, 2) int64 (x, y), may lie outside). With pad >= size, a window that
-        starts beyond the border is moved onto it, which for 'edge' is the same as clipping every
-        coordinate and for 'zero' is all zeros, as every covered position is outside the array."""
-        if self.pad < size:
-            self.pad = max(size, 2 * self.pad)
-            border = cv2.BORDER_REPLICATE if self.mode == "edge" else cv2.BORDER_CONSTANT
-            self.padded = cv2.copyMakeBorder(self.array, *(4 * [self.pad]), border, value=0)
-        Hp, Wp = self.padded.shape
-        x = np.clip(origin[:, 0] + self.pad, 0, Wp - size)
-        y = np.clip(origin[:, 1] + self.pad, 0, Hp - size)
-        return sliding_window_view(self.padded, (size, size))[y, x]
-
-
 class NccImage:
     """One image prepared for NCC with (2p+1)^2 patches: `grey` (H, W) float32 in [0, 1] and, on
     first use, `inv_norm` (H, W) float32 = 1 / sqrt(sum over the patch centred on each pixel of
@@ -94,13 +68,13 @@ class NccImage:
             raise ConfigError(f"NccImage: expected a 2-D grey image, got shape {self.grey.shape}")
         self.patch_radius = _radius("patch_radius", patch_radius)
         self.shape = self.grey.shape
-        self.padded_grey = PaddedImage(self.grey, "edge")
-        self._inv_norm: PaddedImage | None = None
+        self.padded_grey = PaddedMap(self.grey, "edge")
+        self._inv_norm: PaddedMap | None = None
 
     @property
-    def inv_norm(self) -> PaddedImage:
+    def inv_norm(self) -> PaddedMap:
         if self._inv_norm is None:
-            self._inv_norm = PaddedImage(_inverse_patch_norm(self.grey, self.patch_radius), "zero")
+            self._inv_norm = PaddedMap(_inverse_patch_norm(self.grey, self.patch_radius), "zero")
         return self._inv_norm
 
     def patches(self, points: np.ndarray, radius: int) -> tuple[torch.Tensor, torch.Tensor]:

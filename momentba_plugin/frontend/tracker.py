@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import OrderedDict
+from contextlib import contextmanager
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -54,7 +55,9 @@ class TrackerOptions:
     a valid track (None: the kind's default). tau: softmax temperature (None: the kind's calibrated
     value). sigma_w, eig_min, eig_max: covariance window (px) and eigenvalue clamp (px^2).
     patch_radius: NCC patch half-size. weights: folder with trained weights (None: the shipped ones).
-    threads: torch threads. cache_size: prepared images kept. nms_radius, border, rel_threshold,
+    threads: torch threads during each detect/prepare/track call (set on entry, restored on exit;
+    1: with other jobs on the two cores, 2 OpenMP threads made a track step 8-12x slower, see
+    benchmarks/bench_frontend.py). cache_size: prepared images kept. nms_radius, border, rel_threshold,
     min_texture: detector NMS radius (score-map cells), border margin (px), minimum score as a
     fraction of the image's best, and the Shi-Tomasi level below which no keypoint is placed (a
     blank image gives none).
@@ -73,7 +76,7 @@ class TrackerOptions:
     eig_max: float = 100.0
     patch_radius: int = 4
     weights: str | None = None
-    threads: int = 2
+    threads: int = 1
     cache_size: int = 4
     nms_radius: int = 2
     border: int = 8
@@ -116,7 +119,7 @@ class SimilarityTracker:
             self.backend = NccSimilarity(opt.patch_radius)
         else:
             from momentba_plugin.frontend.learned import LearnedSimilarity
-            self.backend = LearnedSimilarity(opt.weights, opt.threads)
+            self.backend = LearnedSimilarity(opt.weights)
         self.tau = float(self.backend.default_tau if opt.tau is None else opt.tau)
         self.min_score = float(self.backend.default_min_score if opt.min_score is None else opt.min_score)
         self.covariance = make_covariance(covariance, tau=self.tau, sigma_w=opt.sigma_w,
@@ -125,7 +128,8 @@ class SimilarityTracker:
                                                 border=opt.border, rel_threshold=opt.rel_threshold)
         self._cache: OrderedDict = OrderedDict()
         #: seconds spent per stage by the last `track` call: prepare (pyramid + network of uncached
-        #: images), coarse (coarse-level searches), correlation (final maps), covariance, fb (reverse check)
+        #: images), coarse (coarse-level searches), correlation (final maps), covariance, fb (reverse
+        #: check), finish (validity gates and output arrays)
         self.last_timings: dict = {}
 
     # --- per-image work -------------------------------------------------------------------------
@@ -141,7 +145,8 @@ class SimilarityTracker:
             self._cache.move_to_end(key)
             return hit[1]
         grey = to_grey_float32(image, name)
-        prepared = PreparedImage(grey, self.backend.prepare(grey, self.options.levels), self.kind)
+        with _torch_threads(self.options.threads):
+            prepared = PreparedImage(grey, self.backend.prepare(grey, self.options.levels), self.kind)
         self._cache[key] = (image, prepared)
         while len(self._cache) > self.options.cache_size:
             self._cache.popitem(last=False)
@@ -151,6 +156,10 @@ class SimilarityTracker:
     def detect(self, image, mask=None) -> np.ndarray:
         """Up to num_features keypoints (N, 2) float64 (u, v), spread over the image; (0, 2) on a blank image.
         mask: optional (H, W) bool, True where keypoints are allowed."""
+        with _torch_threads(self.options.threads):
+            return self._detect(image, mask)
+
+    def _detect(self, image, mask):
         prep = self.prepare(image)
         texture = shi_tomasi_score(prep.grey)
         score, stride = self.backend.detection_score(prep.features, texture)
@@ -161,6 +170,10 @@ class SimilarityTracker:
     # --- tracking -------------------------------------------------------------------------------
     def track(self, ref_image, cur_image, ref_kps, predicted=None) -> TrackResult:
         """Track ref_kps (N, 2) px from ref_image into cur_image; predicted: optional (N, 2) search centres."""
+        with _torch_threads(self.options.threads):
+            return self._track(ref_image, cur_image, ref_kps, predicted)
+
+    def _track(self, ref_image, cur_image, ref_kps, predicted):
         opt = self.options
         clock = [time.perf_counter()]
         timings = self.last_timings = {}
@@ -200,6 +213,7 @@ class SimilarityTracker:
         ok &= _patch_std(ref.grey, kps, opt.patch_radius) > _MIN_PATCH_STD
         score = np.nan_to_num(score, nan=-1.0, posinf=-1.0, neginf=-1.0)
         response = torch.where(valid, resp, torch.zeros_like(resp)).numpy()
+        lap("finish")
         return TrackResult(matched, ok, cov.Sigma.double().numpy(), response, score, origin, flags, fb_error)
 
     def _refine_centres(self, ref, cur, level, kps, centres):
@@ -239,6 +253,19 @@ class SimilarityTracker:
         back = np.rint(start) + mu.double().numpy() - R
         err = np.linalg.norm(back - kps, axis=1)
         return np.where(np.isfinite(err) & valid.flatten(1).any(1).numpy(), err, np.inf)
+
+@contextmanager
+def _torch_threads(n: int):
+    """torch's intra-op thread count set to n inside the block, restored after (about 10 us)."""
+    before = torch.get_num_threads()
+    if before != n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if before != n:
+            torch.set_num_threads(before)
+
 
 #: grey-level std (image in [0, 1]) below which a reference patch counts as blank (untrackable)
 _MIN_PATCH_STD = 2e-3
