@@ -9,8 +9,9 @@ import pytest
 
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend import LKFrontend, OrbFrontend, SimilarityTracker, TrackResult, make_frontend
-from momentba_plugin.frontend.correlation import correlate, make_windows, sample_descriptors
+from momentba_plugin.frontend.correlation import correlate, correlate_windows, make_windows, sample_descriptors
 from momentba_plugin.frontend.image import to_grey_float32
+from momentba_plugin.frontend.windows import PaddedMap
 
 
 def texture(h, w, seed):
@@ -80,6 +81,54 @@ def test_correlation_windows_interpolate_a_linear_descriptor_exactly():
     s = sample_descriptors(desc, np.array([[10.5, 7.25]]), 2, (h, w))
     v = np.array([10.5, 7.25, 1.0])
     np.testing.assert_allclose(s[0], v / np.linalg.norm(v), atol=1e-5)
+
+
+@pytest.mark.parametrize("stride, radius", [(2, 20), (2, 7), (3, 5), (1, 4)])
+def test_fast_correlation_equals_the_training_path(stride, radius):
+    rng = np.random.default_rng(stride * 10 + radius)
+    h, w, D = 30, 40, 5
+    desc = rng.standard_normal((h * w, D)).astype(np.float32)
+    H, W = h * stride, w * stride
+    centres = np.c_[rng.uniform(-25, W + 25, 60), rng.uniform(-25, H + 25, 60)]  # some windows off the image
+    ref = rng.standard_normal((60, D)).astype(np.float32)
+    win = make_windows(centres, radius, stride, (h, w), (H, W))
+    resp, valid = correlate_windows(PaddedMap(desc.reshape(h, w, D), "edge"), ref, centres, radius, stride, (H, W))
+    np.testing.assert_allclose(resp, correlate(desc, ref, win), rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(valid, win.valid)
+
+
+@pytest.mark.parametrize("channels", [(), (3,), (1,)])
+def test_padded_map_windows_equal_clipped_indexing(channels):
+    rng = np.random.default_rng(2)
+    a = rng.standard_normal((13, 17) + channels).astype(np.float32)
+    origin = np.array([[0, 0], [-3, 2], [10, 9], [15, -4], [-40, 50], [100, -100], [5, 5]])
+    for size in (4, 9, 2):  # the border grows once, then is reused
+        edge = PaddedMap(a, "edge").windows(origin, size)
+        zero = PaddedMap(a, "zero").windows(origin, size)
+        assert edge.shape == (len(origin), size, size) + channels
+        for o, e, z in zip(origin, edge, zero):
+            ys, xs = o[1] + np.arange(size), o[0] + np.arange(size)
+            np.testing.assert_array_equal(e, a[np.clip(ys, 0, 12)][:, np.clip(xs, 0, 16)])
+            inside = ((ys >= 0) & (ys < 13))[:, None] & ((xs >= 0) & (xs < 17))[None, :]
+            np.testing.assert_array_equal(z[inside], a[np.clip(ys, 0, 12)][:, np.clip(xs, 0, 16)][inside])
+            assert (z[~inside] == 0).all()
+
+
+def test_tracker_runs_with_its_thread_count_and_restores_the_caller_s(monkeypatch):
+    import torch
+
+    tracker = SimilarityTracker("ncc", num_features=50, threads=1)
+    seen = []
+    real = tracker.backend.responses
+    monkeypatch.setattr(tracker.backend, "responses", lambda *a: seen.append(torch.get_num_threads()) or real(*a))
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        a, b = shifted_pair((1, 0))
+        tracker.track(a, b, tracker.detect(a))
+        assert seen and set(seen) == {1} and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
 
 
 # --- ncc tracker --------------------------------------------------------------------------------

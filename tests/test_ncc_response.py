@@ -6,7 +6,8 @@ import torch
 
 from momentba_plugin.covariance import CovFlag, covariance_from_response
 from momentba_plugin.errors import ConfigError
-from momentba_plugin.frontend.ncc_response import ncc_response_maps, response_origin, sample_patches
+from momentba_plugin.frontend.image import to_grey_float32
+from momentba_plugin.frontend.ncc_response import NccImage, ncc_maps, ncc_response_maps, response_origin, sample_patches
 
 
 @pytest.fixture(scope="module")
@@ -77,3 +78,73 @@ def test_bad_arguments(images):
         ncc_response_maps(ref, cur, np.zeros((1, 2)), np.zeros((1, 2)), patch_radius=0)
     resp, valid = ncc_response_maps(ref, cur, np.zeros((0, 2)), np.zeros((0, 2)))
     assert resp.shape == (0, 41, 41) and valid.shape == (0, 41, 41)
+
+
+def _ncc_float64(ref, cur, pt, centre, p, R):
+    """Brute-force float64 NCC map and validity (reference patch at an integer point), loops over cells."""
+    x, y = int(pt[0]), int(pt[1])
+    T = ref[y - p:y + p + 1, x - p:x + p + 1]
+    T = T - T.mean()
+    ox, oy = np.rint(centre).astype(int) - R
+    H, W = cur.shape
+    out = np.zeros((2 * R + 1, 2 * R + 1))
+    valid = np.zeros(out.shape, bool)
+    for j in range(2 * R + 1):
+        for i in range(2 * R + 1):
+            cx, cy = ox + i, oy + j
+            if cx - p < 0 or cy - p < 0 or cx + p > W - 1 or cy + p > H - 1:
+                continue
+            valid[j, i] = True
+            I = cur[cy - p:cy + p + 1, cx - p:cx + p + 1]
+            I = I - I.mean()
+            d = np.sqrt((T * T).sum() * (I * I).sum())
+            out[j, i] = (T * I).sum() / d if d > 0 else 0.0
+    return out, valid
+
+
+@pytest.mark.parametrize("p, R", [(4, 20), (1, 3), (2, 6)])
+def test_matches_a_float64_brute_force_reference(p, R):
+    # a low-contrast float image (texture std about 0.6 grey levels on a level of 204): float32 sums
+    # must stay accurate (without conditioning or float64 patch norms the error is 1e-2)
+    rng = np.random.default_rng(7)
+    ref = (0.8 + 1e-2 * cv2.GaussianBlur(rng.standard_normal((90, 120)), (0, 0), 1.2)).astype(np.float32)
+    cur = np.roll(ref, (2, 1), axis=(0, 1))
+    pts = np.array([[30.0, 30.0], [60.0, 45.0], [100.0, 70.0], [7.0, 8.0]])
+    centres = pts + np.array([[1.0, 2.0], [0.4, -3.6], [15.0, 12.0], [-6.0, -7.0]])  # the last two are cut by the border
+    resp, valid = ncc_response_maps(ref, cur, pts, centres, p, R)
+    for i in range(len(pts)):
+        expected, inside = _ncc_float64(ref.astype(np.float64), cur.astype(np.float64), pts[i], centres[i], p, R)
+        np.testing.assert_allclose(resp[i].numpy(), expected, atol=3e-4)
+        np.testing.assert_array_equal(valid[i].numpy(), inside)
+    assert not valid[3].all() and (resp[~valid] == 0).all()
+
+
+def test_prepared_images_give_the_same_maps_and_check_the_patch_radius(images):
+    ref, cur = images
+    pts = np.array([[60.3, 50.8], [100.0, 80.0], [3.0, 3.0]])
+    centres = pts + 2.6
+    expected, valid = ncc_response_maps(ref, cur, pts, centres, patch_radius=3, search_radius=7)
+    a = NccImage(to_grey_float32(ref), 3)
+    b = NccImage(to_grey_float32(cur), 3)
+    for radius in (12, 7):  # a larger window first: the padded copies are reused, not re-cut
+        resp, v = ncc_maps(a, b, pts, centres, radius)
+    np.testing.assert_array_equal(v.numpy(), valid.numpy())
+    np.testing.assert_allclose(resp.numpy(), expected.numpy(), atol=1e-6)
+    with pytest.raises(ConfigError, match="patch radii"):
+        ncc_maps(a, NccImage(to_grey_float32(cur), 4), pts, centres, 7)
+
+
+def test_patches_beyond_the_border_repeat_the_edge_pixels(images):
+    ref, _ = images
+    img = ref.astype(np.float32)
+    pts = np.array([[-50.0, 20.5], [1.25, 158.5], [400.0, 900.0]])
+    patches, inside = sample_patches(torch.from_numpy(img), pts, 2)
+    assert not inside.any()
+    H, W = img.shape
+    k = np.arange(-2, 3)
+    for p, patch in zip(pts, patches.numpy()):  # bilinear on clipped coordinates
+        x0, y0 = np.floor(p).astype(int)
+        fx, fy = p - np.floor(p)
+        c = lambda dx, dy: img[np.clip(y0 + k + dy, 0, H - 1)][:, np.clip(x0 + k + dx, 0, W - 1)]
+        expected = (c(0, 0) * (1 - fx) + c(1, 0) * fx) * (1 - fy) + (c(0, 1) * (1 - fx) + c(1, 1) * fx) * fy
+        np.testing.assert_allclose(patch, expected, atol=1e-4)

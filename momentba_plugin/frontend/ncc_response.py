@@ -143,11 +143,12 @@ def ncc_maps(ref: NccImage, cur: NccImage, ref_points, centres, search_radius: i
     valid = torch.from_numpy(ok_y[:, :, None] & ok_x[:, None, :])
 
     # Numerator: each search region (S+2p)^2 correlated with its own template (depthwise conv =
-    # cross-correlation). The region's centre value is subtracted for conditioning only (the template
-    # is zero-mean, so an offset does not change the result; without it float32 sums of ~81 values
-    # near 0.5 lose digits that the division by a small window norm would magnify).
+    # cross-correlation). The region's mean (of every 4th row and column: as good, 2x cheaper) is
+    # subtracted for conditioning only: the template is zero-mean, so an offset does not change the
+    # result, but without it float32 sums of 81 values near the image level lose the digits that the
+    # division by a low-contrast window's norm magnifies (errors 1e-2 instead of 1e-4, see the tests).
     region = cur.padded_grey.windows(origin - p, S + 2 * p)
-    region -= region[:, R + p, R + p].copy()[:, None, None]
+    region -= region[:, ::4, ::4].mean((1, 2), keepdims=True)
     num = F.conv2d(torch.from_numpy(region)[None], tmpl[:, None], groups=n)[0]  # (N, S, S)
     # Denominator: the current image's per-pixel 1 / patch norm (0 where invalid or textureless).
     num *= torch.from_numpy(cur.inv_norm.windows(origin, S))
