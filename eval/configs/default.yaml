@@ -7,7 +7,7 @@ frontend:
   min_distance_px: 10.0
   options: {}
 initializer:
-  min_matches: 80
+  min_matches: 60
   ransac_iterations: 200
   ransac_seed: 0
   homography_ratio: 0.45
@@ -16,10 +16,12 @@ initializer:
   min_parallax_deg: 1.0
   parallax_rank: 50
   min_triangulated: 50
-  min_good_fraction: 0.9
+  min_good_fraction: 0.75
+  min_variance_px2: 1.0
   max_frames: 40
-  min_track_fraction: 0.25
+  min_track_fraction: 0.1
 tracking:
+  match_against: previous
   min_inliers: 25
   huber: 5.991
   pose_rounds: 4
@@ -37,6 +39,7 @@ mapping:
   keyframe_min_tracks: 150
   keyframe_baseline_ratio: 0.08
   new_point_min_parallax_deg: 1.0
+  new_point_min_variance_px2: 1.0
   cull_found_ratio: 0.25
   max_keyframes: 30
 output:

@@ -31,7 +31,7 @@ class FrontendConfig:
 class InitializerConfig:
     """Two-view initialisation as ORB-SLAM's: H and F scored in parallel, chosen by R_H."""
 
-    min_matches: int = 80
+    min_matches: int = 60
     ransac_iterations: int = 200
     ransac_seed: int = 0
     #: R_H = S_H / (S_H + S_F) above this chooses the homography
@@ -43,11 +43,14 @@ class InitializerConfig:
     #: the parallax tested is that of the k-th most parallax-rich point (ORB-SLAM uses k = 50)
     parallax_rank: int = 50
     min_triangulated: int = 50
-    min_good_fraction: float = 0.9
+    #: ORB-SLAM's 0.9 refused good reconstructions on TartanAir hospital for 40+ frames
+    min_good_fraction: float = 0.75
+    #: px² added (times I) to the match covariances in the two-view checks (0: the tracker's own)
+    min_variance_px2: float = 1.0
     #: the reference frame is replaced when this many frames passed without success ...
     max_frames: int = 40
-    #: ... or when fewer than this fraction of its features are still tracked
-    min_track_fraction: float = 0.25
+    #: ... or when fewer than this fraction of its features (or than min_matches) are still tracked
+    min_track_fraction: float = 0.1
 
 
 @dataclass
@@ -57,7 +60,7 @@ class TrackingConfig:
     #: what the tracker matches each frame against: "keyframe" (the newest keyframe, or the
     #: initialisation's reference frame: no drift along a track) or "previous" (the last frame:
     #: smaller appearance change under fast motion, but positions drift along the track)
-    match_against: str = "keyframe"
+    match_against: str = "previous"
     min_inliers: int = 25
     huber: float = 5.991
     pose_rounds: int = 4
@@ -84,6 +87,8 @@ class MappingConfig:
     #: camera displacement since the last keyframe over the median scene depth
     keyframe_baseline_ratio: float = 0.08
     new_point_min_parallax_deg: float = 1.0
+    #: px² added (times I) to the covariances in the new-point reprojection checks (0: none)
+    new_point_min_variance_px2: float = 1.0
     cull_found_ratio: float = 0.25
     #: keyframes kept with their observations; older ones keep only their pose (in the outputs)
     max_keyframes: int = 30

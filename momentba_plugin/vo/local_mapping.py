@@ -18,6 +18,7 @@ from momentba_plugin.ba import solve_ba
 from momentba_plugin.vo import triangulation as tri
 from momentba_plugin.vo.config import MappingConfig
 from momentba_plugin.vo.map import Keyframe, Map
+from momentba_plugin.vo.measurements import floored_information
 from momentba_plugin.vo.poses import orthonormalised
 
 
@@ -75,8 +76,9 @@ def triangulate_new_points(m: Map, kf: Keyframe, K, cfg: MappingConfig, chi2_max
     T1 = np.stack([k.T_cw for k in kfs])[origin]
     flat = np.cumsum([0] + [len(k.uv) for k in kfs])[origin] + orow  # row in the stacked keyframe arrays
     uv1 = np.concatenate([k.uv for k in kfs])[flat]
-    info1 = np.concatenate([k.info for k in kfs])[flat]
-    uv2, info2 = kf.uv[rows], kf.info[rows]
+    floor = cfg.new_point_min_variance_px2
+    info1 = floored_information(np.concatenate([k.cov for k in kfs])[flat], floor)
+    uv2, info2 = kf.uv[rows], floored_information(kf.cov[rows], floor)
     X = tri.triangulate(T1, kf.T_cw, uv1, uv2, K)
     consistent, parallax = tri.check_points(T1, kf.T_cw, X, uv1, uv2, info1, info2, K, chi2_max=chi2_max,
                                             min_parallax_deg=cfg.new_point_min_parallax_deg)
@@ -96,7 +98,8 @@ def triangulate_new_points(m: Map, kf: Keyframe, K, cfg: MappingConfig, chi2_max
         found[found] &= ~other.pending_cov[r[found]]
         if not found.any():
             continue
-        chi2, _ = tri.reprojection_chi2(other.T_cw, Xn[found], other.uv[r[found]], other.info[r[found]], K)
+        chi2, _ = tri.reprojection_chi2(other.T_cw, Xn[found], other.uv[r[found]],
+                                        floored_information(other.cov[r[found]], floor), K)
         ok = chi2 <= chi2_max
         other.point_id[r[found][ok]] = pids[found][ok]
     return NewPoints(new_tids, pids, tids[rejected])

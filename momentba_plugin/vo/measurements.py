@@ -39,6 +39,15 @@ def to_undistorted(camera, uv_d: np.ndarray, cov_d: np.ndarray):
     return np.where(ok[:, None], uv, 0.0), cov, info, ok
 
 
+def floored_information(cov: np.ndarray, min_variance_px2: float) -> np.ndarray:
+    """Information (N, 2, 2) px^-2 of covariances (N, 2, 2) px² with min_variance_px2 * I added: a
+    floor for gates that a tracker's over-confident sub-pixel covariances would make too strict."""
+    c = np.asarray(cov, np.float64) + min_variance_px2 * np.eye(2)
+    det = c[:, 0, 0] * c[:, 1, 1] - c[:, 0, 1] * c[:, 1, 0]
+    info = np.stack([np.stack([c[:, 1, 1], -c[:, 0, 1]], -1), np.stack([-c[:, 1, 0], c[:, 0, 0]], -1)], 1)
+    return info / det[:, None, None]
+
+
 def covariance_summary(cov: np.ndarray) -> dict:
     """Statistics of covariances (N, 2, 2) px²: trace and anisotropy (sqrt(lambda_max / lambda_min))."""
     if len(cov) == 0:

@@ -33,7 +33,7 @@ from momentba_plugin.vo import triangulation as tri
 from momentba_plugin.vo.config import VOConfig
 from momentba_plugin.vo.initializer import initialize_two_view
 from momentba_plugin.vo.map import Map
-from momentba_plugin.vo.measurements import to_undistorted
+from momentba_plugin.vo.measurements import floored_information, to_undistorted
 from momentba_plugin.vo.poses import orthonormalised, power
 from momentba_plugin.vo.tracking import optimise_pose, search_centres, track_into
 from momentba_plugin.vo.tracks import Tracks
@@ -291,17 +291,21 @@ class VisualOdometry:
             st.have_cov = True
         st.history.append((cur.index, cur.timestamp, self.tracks.track_id.copy(), self.tracks.uv.copy(),
                            self.tracks.info.copy()))
-        if len(self.tracks) < cfg.min_track_fraction * st.n_start or cur.index - st.frame_index > cfg.max_frames:
+        too_few = len(self.tracks) < max(cfg.min_track_fraction * st.n_start, cfg.min_matches)
+        if too_few or cur.index - st.frame_index > cfg.max_frames:
             self.counters["init_restarts"] += 1
             self._start_init(cur, self._anchor_at(cur.index))
             return
         rows = np.searchsorted(st.track_id, self.tracks.track_id)
         t0 = time.perf_counter()
-        result = initialize_two_view(st.uv[rows], self.tracks.uv, st.info[rows], self.tracks.info, self.K, cfg)
+        info_ref = floored_information(st.cov[rows], cfg.min_variance_px2)
+        info_cur = floored_information(self.tracks.cov, cfg.min_variance_px2)
+        result = initialize_two_view(st.uv[rows], self.tracks.uv, info_ref, info_cur, self.K, cfg)
         self.timings["initialise"] += time.perf_counter() - t0
         self.counters["init_attempts"] += 1
         if not result.ok:
-            log.debug("frame %d: initialisation refused: %s", cur.index, result.reason)
+            log.debug("frame %d: initialisation from frame %d refused (%d of %d tracks): %s", cur.index,
+                      st.frame_index, len(self.tracks), st.n_start, result.reason)
             self._last_init_reason = result.reason
             return
         if not self._build_map(cur, result, rows):
@@ -447,6 +451,8 @@ class VisualOdometry:
         self.timings["pose"] += time.perf_counter() - t0
         self.map.points.count(self.tracks.point_id[use], inl)
         n_inl = int(inl.sum())
+        log.debug("frame %d: %d tracks, %d followed, %d mapped followed, %d pose inliers", cur.index,
+                  len(tf.ok), int(tf.ok.sum()), int(use.sum()), n_inl)
         if n_inl < cfg_t.min_inliers:
             self._lost(cur, f"{n_inl} pose inliers < {cfg_t.min_inliers} ({int(tf.ok.sum())} of {len(tf.ok)} "
                             f"tracks followed, {int(use.sum())} with map points)")
