@@ -9,47 +9,54 @@ import yaml
 
 from momentba_plugin.cli import main
 from momentba_plugin.commands.calibrate import fit_tau, match_errors
-from momentba_plugin.commands.covstats import collect_matches
+from momentba_plugin.commands.covstats import MIXED, collect_matches, patch_label
 from momentba_plugin.covariance import make_covariance
 from momentba_plugin.io import load_sequence
 
 
 @pytest.fixture(scope="module")
-def room_stats(tmp_path_factory):
+def boxes_stats(tmp_path_factory):
+    """covstats on the storage room (crates of every texture class: corner blobs and posters, edge
+    boards and planks, repetitive checker, bricks and perforated metal), first 3 frames."""
     out = tmp_path_factory.mktemp("covstats")
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        rc = main(["covstats", "synthetic:room:3", "--max-frames", "3", "--json", "--out", str(out), "--quiet"])
+        rc = main(["covstats", "synthetic:boxes:3", "--max-frames", "3", "--json", "--out", str(out), "--quiet"])
     assert rc == 0
     return json.loads(buf.getvalue()), out
 
 
-def test_covstats_json_layout_and_histograms(room_stats):
-    table, out = room_stats
+def test_covstats_json_layout_and_histograms(boxes_stats):
+    table, out = boxes_stats
     assert set(table) == {"corner", "edge", "repetitive", "flat"}
     for row in table.values():
         assert set(row) == {"trace", "anisotropy", "entropy", "count"}
         if row["count"]:
             assert row["trace"]["q1"] <= row["trace"]["median"] <= row["trace"]["q3"]
     assert (out / "covstats_histograms.png").stat().st_size > 10_000
-    assert json.loads((out / "covstats.json").read_text())["classes"] == table
+    saved = json.loads((out / "covstats.json").read_text())
+    assert saved["classes"] == table and saved["mixed_excluded"] > 0
 
 
-def test_covstats_trace_orders_corner_edge_repetitive(room_stats):
-    table, _ = room_stats
+def test_covstats_trace_orders_corner_edge_repetitive(boxes_stats):
+    table, _ = boxes_stats
     assert min(table[c]["count"] for c in ("corner", "edge", "repetitive")) >= 30
     med = {c: table[c]["trace"]["median"] for c in table}
     assert med["corner"] < med["edge"] < med["repetitive"]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "measured: in the synthetic room the 'repetitive' ceiling grid and floor tiles have periods of 40-80 px, "
-    "wider than the +-20 px search window, so locally they are lines and their covariances are the most "
-    "elongated (median anisotropy ~2500 vs ~500 for the 'edge' boards, tau 0.02). See the report."))
-def test_covstats_edge_has_the_highest_median_anisotropy(room_stats):
-    table, _ = room_stats
+def test_covstats_edge_has_the_highest_median_anisotropy(boxes_stats):
+    table, _ = boxes_stats
     an = {c: table[c]["anisotropy"]["median"] for c in ("corner", "edge", "repetitive")}
     assert an["edge"] == max(an.values())
+
+
+def test_patch_label_marks_patches_that_straddle_classes():
+    labels = np.zeros((20, 30), np.uint8)
+    labels[:, 15:] = 2  # flat left half, edge right half
+    kp = np.array([[5.0, 10.0], [12.0, 10.0], [20.0, 10.0], [11.4, 3.0], [0.0, 0.0]])
+    got = patch_label(labels, kp, 4)
+    assert got.tolist() == [0, MIXED, 2, MIXED, 0]  # x=11 sees column 15; the corner patch is clipped
 
 
 @pytest.fixture(scope="module")

@@ -6,6 +6,11 @@ maps in frame i+1 centred on the same position (a zero-motion prediction, no gro
 then the covariance step. Matches are grouped by the texture label under the keypoint where the
 sequence has labels (synthetic scenes: corner, edge, repetitive, flat), else all in "all".
 
+Label rule: a keypoint belongs to a class only when its whole matching patch ((2p+1)^2, 9x9) carries
+that one label; a patch that straddles two classes (typically a "flat" wall pixel next to a poster
+frame or a door: a detector needs gradient, and on a flat surface it finds it only at such borders)
+is MIXED and left out of the per-class statistics (counted in the output).
+
 This module also holds the match collection that `momentba calibrate` and
 `eval/covariance_quality.py` reuse (`collect_matches`, `Matches`).
 """
@@ -20,6 +25,8 @@ log = logging.getLogger(__name__)
 
 #: class names by label value (synthetic labels: 0 flat, 1 corner-rich, 2 edge, 3 repetitive)
 CLASS_NAMES = ("flat", "corner", "edge", "repetitive")
+#: label of a keypoint whose patch mixes classes (-1: the sequence has no labels)
+MIXED = -2
 STATISTICS = ("trace", "anisotropy", "entropy")
 
 
@@ -41,7 +48,7 @@ class Matches:
 
     response/valid: (M, S, S) float32 / bool torch maps; origin: (M, 2) int64 image position of map
     cell (0, 0) in frame b; kp_a: (M, 2) keypoints in frame a (px); label: (M,) int8 texture class
-    (-1 = none); uv_true: (M, 2) true position in frame b (NaN where unknown); pair: (M,) index of
+    of the keypoint's patch (-1 = no labels, MIXED = the patch straddles classes); uv_true: (M, 2) true position in frame b (NaN where unknown); pair: (M,) index of
     frame a; source: name of the sequence.
     """
 
@@ -104,6 +111,22 @@ def detect_keypoints(grey_u8, n: int):
     return np.concatenate([corners, np.stack([xs[order], ys[order]], 1).astype(np.float64)])
 
 
+def patch_label(labels, kp, radius: int):
+    """(N,) int8 class of the (2r+1)^2 patch around each keypoint kp (N, 2) (x, y px, rounded) in the
+    label image (H, W): the label when the whole patch (clipped to the image) has one, MIXED otherwise."""
+    import numpy as np
+
+    H, W = labels.shape
+    r = np.rint(kp).astype(int)
+    off = np.arange(-radius, radius + 1)
+    ys = np.clip(r[:, 1, None] + off, 0, H - 1)
+    xs = np.clip(r[:, 0, None] + off, 0, W - 1)
+    patch = labels[ys[:, :, None], xs[:, None, :]]  # (N, K, K)
+    centre = patch[:, radius, radius]
+    pure = (patch == centre[:, None, None]).all((1, 2))
+    return np.where(pure, centre, MIXED).astype(np.int8)
+
+
 def match_pair(img_a, img_b, kp_a, centres, *, patch_radius=4, search_radius=20):
     """NCC response maps of keypoints kp_a (frame a) around centres (frame b): (response, valid, origin)."""
     from momentba_plugin.frontend.ncc_response import ncc_response_maps, response_origin
@@ -138,8 +161,7 @@ def collect_matches(sequence, *, max_frames=10, features=400, search_radius=20, 
                                              search_radius=search_radius)
         label = np.full(len(kp), -1, dtype=np.int8)
         if prev.labels is not None and len(kp):
-            r = np.rint(kp).astype(int)
-            label = prev.labels[r[:, 1], r[:, 0]].astype(np.int8)
+            label = patch_label(prev.labels, kp, patch_radius)
         uv_true = np.full((len(kp), 2), np.nan)
         has_gt = (gt is not None and prev.depth is not None and np.isfinite(gt[i]).all() and np.isfinite(gt[i + 1]).all())
         if has_gt and len(kp):
@@ -249,7 +271,9 @@ def run(args) -> int:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "covstats.json").write_text(json.dumps({"settings": model.options(), "classes": table}, indent=2))
+        mixed = int(np.count_nonzero(matches.label == MIXED))
+        (out / "covstats.json").write_text(json.dumps({"settings": model.options(), "classes": table,
+                                                       "mixed_excluded": mixed}, indent=2))
         save_histograms(stats, matches.label, out / "covstats_histograms.png",
                         f"{seq.name}: {len(matches)} NCC matches, tau={model.tau:g}, sigma_w={model.sigma_w:g}")
         log.info("wrote %s", out / "covstats_histograms.png")
@@ -265,4 +289,6 @@ def run(args) -> int:
         print(f"{name:<11} {row['count']:>6}  " + "  ".join(f"{c:>28}" for c in cells))
     flagged = int(np.count_nonzero(res.flags.numpy() != 0))
     print(f"flagged matches (any CovFlag): {flagged} of {len(matches)}")
+    if (matches.label == MIXED).any():
+        print(f"left out: {int(np.count_nonzero(matches.label == MIXED))} keypoints whose 9x9 patch mixes texture classes")
     return 0

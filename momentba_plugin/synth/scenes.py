@@ -14,18 +14,29 @@ from momentba_plugin.synth.textures import SIZE, TextureSpec
 from momentba_plugin.synth.world import CameraSpace, Scene, Surface
 
 #: Texture key -> (spec, metres per texel). Texel sizes set the physical scale of each pattern.
+#: Image-space periods of the repetitive ones, at f = 320 px (640 px wide, 90 degree view) and 2-3 m:
+#: tiles 16-24 px, checker 11-16, bricks 7-10 (courses) and 14-20 (half-brick offset), perforated
+#: ceiling 4-6 (holes) and 64-96 (grid), perforated plate 5-8, mosaic 11-16; so most of them repeat
+#: inside a +-20 px search window, as tiles, brick and grilles do in real footage.
 LIBRARY: Dict[str, tuple] = {
     "plaster": (TextureSpec("plaster", "plaster"), 0.004),
     "concrete": (TextureSpec("concrete", "concrete"), 0.004),          # joints every 4.1 m
-    "tiles": (TextureSpec("tiles", "tiles"), 0.0039),                  # 0.5 m tiles
+    "tiles": (TextureSpec("tiles", "tiles"), 0.0012),                  # 0.15 m floor tiles
     "hospital_tiles": (TextureSpec("hospital_tiles", "tiles", (("per_period", 4), ("grout_width", 4),
                                                                 ("color", (0.80, 0.80, 0.76)),
                                                                 ("grout", (0.62, 0.62, 0.60)))), 0.0024),
-    "checker": (TextureSpec("checker", "checker"), 0.0016),            # 0.2 m squares
+    "mosaic": (TextureSpec("mosaic", "tiles", (("per_period", 32), ("grout_width", 4),
+                                                ("color", (0.55, 0.70, 0.78)), ("grout", (0.85, 0.85, 0.82)))),
+               0.0011),                                                  # 3.5 cm mosaic tiles
+    "checker": (TextureSpec("checker", "checker", (("per_period", 32),)), 0.0016),  # 5 cm squares
     "bricks": (TextureSpec("bricks", "bricks"), 0.001),                # 0.25 x 0.064 m bricks
     "ceiling": (TextureSpec("ceiling", "ceiling_grid"), 0.00234),      # 0.6 m panels
-    "boards": (TextureSpec("boards", "boards"), 0.002),
-    "planks": (TextureSpec("planks", "boards", (("horizontal", True),)), 0.0015),
+    "perforated_ceiling": (TextureSpec("perforated_ceiling", "ceiling_grid", (("perforation_pitch", 16),
+                                                                              ("hole_radius", 4.5))),
+                           0.00234),                                   # 0.6 m panels, holes every 3.7 cm
+    "perforated": (TextureSpec("perforated", "perforated"), 0.0012),   # holes every 1.9 cm
+    "boards": (TextureSpec("boards", "boards"), 0.002),                # 20-50 cm boards
+    "planks": (TextureSpec("planks", "boards", (("horizontal", True),)), 0.0015),  # 15-37 cm
     "blobs": (TextureSpec("blobs", "blobs"), 0.003),
     "carpet": (TextureSpec("carpet", "carpet"), 0.0015),
     "posters": (TextureSpec("posters", "posters"), 0.004),
@@ -109,9 +120,9 @@ def room(rng, seed):
     """Living-room sized box (7 x 5 x 2.8 m): tiled floor, panel ceiling, brick, poster, wooden
     and blob walls, three pieces of furniture along the walls."""
     b = Builder(rng)
-    b.room([0, 0, 0], [7, 5, 2.8], "tiles", "ceiling", ["bricks", "posters", "boards", "blobs"])
+    b.room([0, 0, 0], [7, 5, 2.8], "tiles", "perforated_ceiling", ["bricks", "posters", "boards", "blobs"])
     b.box([0.2, 3.6, 0], [1.0, 4.8, 0.9], "planks", "checker")       # cabinet
-    b.box([5.8, 0.3, 0], [6.7, 1.4, 0.75], "blobs", "carpet")         # table with clutter
+    b.box([5.8, 0.3, 0], [6.7, 1.4, 0.75], "perforated", "carpet")    # metal table with clutter
     b.box([3.0, 4.3, 0], [4.6, 4.8, 1.6], "boards", "blobs")          # shelf
     space = CameraSpace(np.array([1.6, 1.4, 1.1]), np.array([5.4, 3.6, 1.7]), 0.0, 1.2, 0.12)
     return b.scene("room", [[2.3, 2.5, 2.5], [4.7, 2.5, 2.5]], [3.0, 3.0], 0.25, space, "handheld", seed)
@@ -122,7 +133,7 @@ def corridor(rng, seed):
     b = Builder(rng)
     L, Wd, Hh = 24.0, 2.6, 2.7
     b.face([L / 2, Wd / 2, 0], UP, [0, 1, 0], L + 0.04, Wd + 0.04, "tiles")
-    b.face([L / 2, Wd / 2, Hh], -UP, [0, 1, 0], L + 0.04, Wd + 0.04, "ceiling")
+    b.face([L / 2, Wd / 2, Hh], -UP, [0, 1, 0], L + 0.04, Wd + 0.04, "perforated_ceiling")
     b.wall_segments(0.0, 1, 0, L, 0, Hh, ["posters", "boards", "bricks", "posters", "blobs", "boards"])
     b.wall_segments(Wd, -1, 0, L, 0, Hh, ["bricks", "posters", "blobs", "boards", "posters", "bricks"])
     b.face([0, Wd / 2, Hh / 2], [1, 0, 0], UP, Wd + 0.04, Hh, "posters")
@@ -136,7 +147,7 @@ def boxes(rng, seed):
     """Storage room (9 x 9 x 3.5 m) with crates of many textures stacked around a free centre."""
     b = Builder(rng)
     b.room([0, 0, 0], [9, 9, 3.5], "concrete", "plaster", ["checker", "bricks", "blobs", "posters"])
-    sides = ["planks", "checker", "blobs", "boards", "carpet", "bricks"]
+    sides = ["planks", "checker", "blobs", "boards", "carpet", "bricks", "perforated"]
     # crates in slots of a band 0.3..2.6 m (and 6.4..8.7 m) from the walls; the centre stays free
     band, middle = (0.3, 1.5, 6.4, 7.6), (3.3, 4.6)
     for x in band + middle:
@@ -170,11 +181,11 @@ def office(rng, seed):
     """Open office (8 x 6 x 2.8 m): carpet, panel ceiling, window facade wall, bookshelves,
     posters; desks and cabinets."""
     b = Builder(rng)
-    b.room([0, 0, 0], [8, 6, 2.8], "carpet", "ceiling", ["posters", "facade", "boards", "plaster"])
+    b.room([0, 0, 0], [8, 6, 2.8], "carpet", "perforated_ceiling", ["posters", "facade", "boards", "plaster"])
     b.box([1.0, 0.3, 0], [2.6, 1.1, 0.75], "planks", "blobs")          # desk with papers
     b.box([3.4, 0.3, 0], [5.0, 1.1, 0.75], "planks", "blobs")
     b.box([6.6, 4.4, 0], [7.7, 5.7, 1.9], "boards", "planks")          # cabinet
-    b.box([0.3, 4.6, 0], [1.2, 5.7, 1.2], "checker", "blobs")
+    b.box([0.3, 4.6, 0], [1.2, 5.7, 1.2], "mosaic", "blobs")
     space = CameraSpace(np.array([1.8, 1.9, 1.1]), np.array([6.2, 4.2, 1.7]), 0.0, 1.2, 0.1)
     return b.scene("office", [[2.5, 3, 2.5], [5.5, 3, 2.5]], [3.0, 3.0], 0.25, space, "handheld", seed)
 

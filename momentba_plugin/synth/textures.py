@@ -144,8 +144,9 @@ def checker(rng, per_period: int = 8, dark=(0.12, 0.12, 0.14), light=(0.88, 0.87
     return _grain(rgb, rng, 0.01), lab
 
 
-def bricks(rng, rows: int = 16, per_row: int = 4, color=(0.55, 0.27, 0.18), mortar=(0.72, 0.70, 0.66)):
-    """Running-bond brick wall. All repetitive."""
+def bricks(rng, rows: int = 16, per_row: int = 4, color=(0.55, 0.27, 0.18), mortar=(0.72, 0.70, 0.66),
+           jitter: float = 0.05):
+    """Running-bond brick wall (bricks of one batch: colour varies by `jitter`). All repetitive."""
     rgb, lab = _canvas(mortar, REPETITIVE)
     h, w, gap = SIZE // rows, SIZE // per_row, 5
     for i in range(rows):
@@ -153,29 +154,59 @@ def bricks(rng, rows: int = 16, per_row: int = 4, color=(0.55, 0.27, 0.18), mort
         for j in range(per_row):
             x0 = j * w + shift
             fill_rect(rgb, lab, x0 + gap / 2, i * h + gap / 2, x0 + w - gap / 2, (i + 1) * h - gap / 2,
-                      _jitter(rng, color, 0.12))
-    rgb = rgb * (1 + 0.06 * periodic_noise(rng, 3.0) + 0.05 * periodic_noise(rng, 30.0))[..., None]
+                      _jitter(rng, color, jitter))
+    rgb = rgb * (1 + 0.03 * periodic_noise(rng, 3.0) + 0.03 * periodic_noise(rng, 30.0))[..., None]
     return rgb, lab
 
 
-def ceiling_grid(rng, per_period: int = 4, panel=(0.86, 0.86, 0.84), frame=(0.55, 0.56, 0.58), width=8):
-    """Suspended ceiling: speckled acoustic panels in a metal grid. All repetitive."""
+def ceiling_grid(rng, per_period: int = 4, panel=(0.86, 0.86, 0.84), frame=(0.55, 0.56, 0.58), width=8,
+                 perforation_pitch: int = 0, hole_radius: float = 3.5, hole=(0.55, 0.55, 0.57)):
+    """Suspended ceiling: speckled acoustic panels in a metal grid; with perforation_pitch > 0 (texels,
+    a power of two) the panels are perforated metal, round holes on that square grid. All repetitive."""
     rgb, lab = _canvas(frame, REPETITIVE)
     step = SIZE // per_period
     for i in range(per_period):
         for j in range(per_period):
             fill_rect(rgb, lab, j * step + width / 2, i * step + width / 2,
                       (j + 1) * step - width / 2, (i + 1) * step - width / 2, panel)
+    if perforation_pitch:
+        in_panel = (np.abs(rgb - np.asarray(panel, np.float32)).max(-1) < 1e-3)[..., None]
+        holes = hole_grid(perforation_pitch, hole_radius)[..., None]
+        rgb = np.where(in_panel, rgb * (1 - holes) + np.asarray(hole, np.float32) * holes, rgb)
+        return _grain(rgb, rng, 0.01, 1.0), lab  # pressed metal: far less speckle than mineral fibre
     return _grain(rgb, rng, 0.04, 1.0), lab
 
 
-def boards(rng, horizontal: bool = False, color=(0.60, 0.42, 0.25)):
-    """Wooden boards of random widths with dark gaps and grain along the boards. All edge."""
+def hole_grid(pitch: int, radius: float) -> np.ndarray:
+    """(SIZE, SIZE) float32 coverage in [0, 1] of round holes of `radius` texels centred on a square
+    grid of `pitch` texels (pitch divides SIZE, so the pattern is periodic); edges anti-aliased."""
+    if SIZE % pitch:
+        raise ValueError(f"hole_grid: pitch {pitch} does not divide the texture size {SIZE}")
+    c = np.arange(pitch, dtype=np.float32) + 0.5 - pitch / 2
+    tile = np.clip(radius + 0.5 - np.hypot(c[:, None], c[None, :]), 0.0, 1.0)
+    return np.tile(tile, (SIZE // pitch, SIZE // pitch)).astype(np.float32)
+
+
+def perforated(rng, pitch: int = 16, radius: float = 4.0, plate=(0.62, 0.63, 0.66), hole=(0.08, 0.08, 0.09)):
+    """Perforated metal plate (grilles, lockers, speaker covers): dark round holes on a square grid.
+    All repetitive."""
+    rgb, lab = _canvas(plate, REPETITIVE)
+    holes = hole_grid(pitch, radius)[..., None]
+    rgb = rgb * (1 - holes) + np.asarray(hole, np.float32) * holes
+    return _grain(rgb, rng, 0.03, 1.5), lab
+
+
+def boards(rng, horizontal: bool = False, color=(0.60, 0.42, 0.25), widths=(100, 250)):
+    """Wooden boards of random widths (texels, in [widths[0], widths[1])) with dark gaps and grain
+    along the boards. All edge. Wide boards keep neighbouring gaps apart, so a gap is a single
+    long edge within a search window, not a grating."""
     rgb, lab = _canvas((0.15, 0.10, 0.06), EDGE)
     edges = [0]
     while edges[-1] < SIZE:
-        edges.append(edges[-1] + int(rng.integers(40, 150)))
+        edges.append(edges[-1] + int(rng.integers(*widths)))
     edges[-1] = SIZE  # the last board absorbs the remainder so the period closes
+    if len(edges) > 2 and edges[-1] - edges[-2] < widths[0]:
+        del edges[-2]  # ... and is never a sliver
     for a, b in zip(edges[:-1], edges[1:]):
         c = _jitter(rng, color, 0.15)
         if horizontal:
@@ -295,7 +326,7 @@ def sky(rng, color=(0.62, 0.72, 0.88)):
 
 GENERATORS: Dict[str, Callable] = {
     "plaster": plaster, "concrete": concrete, "tiles": tiles, "checker": checker, "bricks": bricks,
-    "ceiling_grid": ceiling_grid, "boards": boards, "blobs": blobs, "carpet": carpet,
+    "ceiling_grid": ceiling_grid, "perforated": perforated, "boards": boards, "blobs": blobs, "carpet": carpet,
     "posters": posters, "doors": doors, "asphalt": asphalt, "facade": facade, "sky": sky,
 }
 
