@@ -15,9 +15,10 @@ from momentba_plugin.synth.world import CameraSpace, Scene, Surface
 
 #: Texture key -> (spec, metres per texel). Texel sizes set the physical scale of each pattern.
 #: Image-space periods of the repetitive ones, at f = 320 px (640 px wide, 90 degree view) and 2-3 m:
-#: tiles 16-24 px, checker 11-16, bricks 7-10 (courses) and 14-20 (half-brick offset), perforated
-#: ceiling 4-6 (holes) and 64-96 (grid), perforated plate 5-8, mosaic 11-16; so most of them repeat
-#: inside a +-20 px search window, as tiles, brick and grilles do in real footage.
+#: tiles 16-25 px, checker 11-16, bricks 7-10 (courses) and 14-20 (half-brick offset), perforated
+#: ceiling 4-6 (holes; 9 at 1.3 m overhead) and 64-96 (grid), perforated plate 4-6, mosaic 4-6; so
+#: they repeat inside a +-20 px search window, as tiles, brick and grilles do in real footage
+#: (hospital_tiles, 0.6 m, and facade windows, 3.8 m, are the large-period exceptions).
 LIBRARY: Dict[str, tuple] = {
     "plaster": (TextureSpec("plaster", "plaster"), 0.004),
     "concrete": (TextureSpec("concrete", "concrete"), 0.004),          # joints every 4.1 m
@@ -34,7 +35,7 @@ LIBRARY: Dict[str, tuple] = {
     "perforated_ceiling": (TextureSpec("perforated_ceiling", "ceiling_grid", (("perforation_pitch", 16),
                                                                               ("hole_radius", 4.5))),
                            0.00234),                                   # 0.6 m panels, holes every 3.7 cm
-    "perforated": (TextureSpec("perforated", "perforated"), 0.0012),   # holes every 1.9 cm
+    "perforated": (TextureSpec("perforated", "perforated"), 0.0025),   # holes every 4 cm
     "boards": (TextureSpec("boards", "boards"), 0.002),                # 20-50 cm boards
     "planks": (TextureSpec("planks", "boards", (("horizontal", True),)), 0.0015),  # 15-37 cm
     "blobs": (TextureSpec("blobs", "blobs"), 0.003),
