@@ -65,3 +65,20 @@ def test_learned_blank_image_and_border_keypoints(tracker):
     assert tracker.detect(blank).shape == (0, 2)
     res = tracker.track(blank, blank, np.array([[0.0, 0.0], [139.0, 99.0], [70.0, 50.0]]))
     assert not res.valid.any() and np.isfinite(res.cov).all() and np.isfinite(res.kps).all()
+
+
+@pytest.mark.parametrize("shape", [(96, 128), (45, 67)])  # even and odd sides (half-resolution rounding)
+def test_inference_path_equals_the_training_forward(shape):
+    import torch
+
+    from momentba_plugin.frontend.network import channels_last_unit
+
+    net, _ = load_network()
+    fast = load_network()[0].to(memory_format=torch.channels_last)
+    img = cv2.GaussianBlur(np.random.default_rng(4).random(shape).astype(np.float32), (0, 0), 1.0)
+    with torch.inference_mode():
+        logits, desc = net(torch.from_numpy(img)[None, None])
+    score, rows = fast.infer(img)
+    assert score.shape == tuple(desc.shape[-2:]) and rows.shape == (score.size, desc.shape[1])
+    np.testing.assert_allclose(score, logits[0, 0].numpy(), atol=1e-5)
+    np.testing.assert_allclose(rows, channels_last_unit(desc), atol=1e-5)

@@ -16,7 +16,7 @@ import yaml
 
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.correlation import correlate_windows, sample_descriptors
-from momentba_plugin.frontend.network import STRIDE, DescriptorNet, NetworkConfig, channels_last_unit
+from momentba_plugin.frontend.network import STRIDE, DescriptorNet, NetworkConfig
 from momentba_plugin.frontend.pyramid import build_pyramid
 from momentba_plugin.frontend.windows import PaddedMap
 
@@ -67,16 +67,16 @@ class LearnedSimilarity:
     default_min_score = 0.5  #: minimum descriptor cosine at the peak
 
     def __init__(self, weights=None):
-        self.net, self.meta = load_network(weights)
+        net, self.meta = load_network(weights)
+        self.net = net.to(memory_format=torch.channels_last)  # what DescriptorNet.infer runs fastest with
         self.default_tau = float(self.meta["tau"])
 
     def prepare(self, grey, levels: int):
         out = []
-        with torch.inference_mode():
-            for i, img in enumerate(build_pyramid(grey, levels)):
-                score, desc = self.net(torch.from_numpy(img)[None, None])
-                s = torch.sigmoid(score[0, 0]).numpy() if i == 0 else np.zeros((0, 0), np.float32)
-                out.append(LearnedLevel(channels_last_unit(desc), tuple(desc.shape[-2:]), img.shape, s))
+        for i, img in enumerate(build_pyramid(grey, levels)):
+            logits, desc = self.net.infer(img)
+            s = torch.sigmoid(torch.from_numpy(logits)).numpy() if i == 0 else np.zeros((0, 0), np.float32)
+            out.append(LearnedLevel(desc, tuple(logits.shape), img.shape, s))
         return out
 
     def num_levels(self, prepared) -> int:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import cv2
 import numpy as np
 import torch
 import torch.nn as nn
@@ -58,6 +59,37 @@ class DescriptorNet(nn.Module):
         up = F.interpolate(quarter, size=half.shape[-2:], mode="bilinear", align_corners=False)
         feat = self.fuse(torch.cat([half, up], dim=1))
         return self.score_head(feat), self.desc_head(feat)
+
+    @torch.inference_mode()
+    def infer(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`forward` of one (H, W) float32 image for CPU inference: (score logits (h, w), unit-length
+        descriptors (h*w, D), cell (j, i) in row j*w + i), the same values as forward + normalisation
+        up to float rounding (see the tests) and about 15% cheaper, as it runs channels-last (call
+        `.to(memory_format=torch.channels_last)` on the module first, else it is slower), does the
+        one-channel first layer as OpenCV 3x3 filters (torch's convolution is slow with one input
+        channel), the 1x1 fuse layer as two matrix products on the half-resolution and upsampled
+        features (no concatenation) and both heads as one product, giving the descriptor rows directly."""
+        x = _normalise(torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32))[None, None])[0, 0].numpy()
+        conv = self.full[0]
+        first = np.empty((conv.out_channels,) + x.shape, np.float32)
+        for k in range(conv.out_channels):  # zero padding and cross-correlation, as Conv2d(padding=1)
+            cv2.filter2D(x, -1, conv.weight[k, 0].numpy(), dst=first[k], borderType=cv2.BORDER_CONSTANT,
+                         delta=float(conv.bias[k]))
+        hwc = torch.from_numpy(cv2.merge(list(first))).relu_().reshape(*x.shape, -1)  # (H, W, c1)
+        half = self.down2(hwc.permute(2, 0, 1)[None])  # an NCHW view of channels-last memory
+        quarter = self.down4(half)
+        up = F.interpolate(quarter, size=half.shape[-2:], mode="bilinear", align_corners=False)
+        h, w = half.shape[-2:]
+        rows = lambda t: t[0].permute(1, 2, 0).reshape(h * w, -1)  # channels-last -> (h*w, C) view
+        fuse, c2 = self.fuse[0], half.shape[1]
+        weight = fuse.weight[:, :, 0, 0]
+        feat = torch.addmm(fuse.bias, rows(half), weight[:, :c2].T).addmm_(rows(up), weight[:, c2:].T).relu_()
+        heads_w = torch.cat([self.score_head.weight, self.desc_head.weight])[:, :, 0, 0]
+        heads_b = torch.cat([self.score_head.bias, self.desc_head.bias])
+        out = torch.addmm(heads_b, feat, heads_w.T)  # (h*w, 1 + D)
+        desc = out[:, 1:]
+        desc = desc / torch.linalg.vector_norm(desc, dim=1, keepdim=True).clamp_min(1e-12)
+        return out[:, 0].reshape(h, w).numpy(), desc.numpy()
 
 
 def _normalise(images: torch.Tensor) -> torch.Tensor:
