@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -41,6 +41,8 @@ from momentba_plugin.vo.tracks import Tracks
 log = logging.getLogger(__name__)
 
 INITIALISING, TRACKING = "initialising", "tracking"
+#: tracked steps whose median speed carries the scale over to a new map
+SPEED_WINDOW = 10
 
 
 @dataclass
@@ -116,6 +118,9 @@ class VisualOdometry:
         self._T_before = None          # T_cw of the tracked frame before it (index _before_index)
         self._last_index = -1
         self._before_index = -1
+        #: camera speeds (world units per frame) of the last tracked steps: their median scales a
+        #: new map after a loss (one step's speed is too noisy)
+        self._speeds = deque(maxlen=SPEED_WINDOW)
         self._since_kf = 0
         self._mapped_at_kf = 0
         self._cov_sum = np.zeros(3)    # trace, anisotropy, count of the measurements used
@@ -249,6 +254,9 @@ class VisualOdometry:
         """Record the pose of the newest tracked frame (the previous one becomes the velocity's base)."""
         self._T_before, self._before_index = self._T_last, self._last_index
         self._T_last, self._last_index = orthonormalised(T_cw), index
+        if self._T_before is not None:
+            step = np.linalg.norm(tri.camera_centre(self._T_last) - tri.camera_centre(self._T_before))
+            self._speeds.append(step / (index - self._before_index))
 
     def _velocity(self) -> np.ndarray:
         """Constant-velocity motion per frame, V = T_cw[k] T_cw[k-1]^-1 (identity before two poses)."""
@@ -269,7 +277,7 @@ class VisualOdometry:
         velocity (exact when `index` is the last tracked frame); the origin before any map."""
         if self._T_last is None:
             return Anchor(np.eye(4), None, "origin")
-        speed = float(np.linalg.norm(self._velocity()[:3, 3]))
+        speed = float(np.median(self._speeds)) if self._speeds else float(np.linalg.norm(self._velocity()[:3, 3]))
         kind = "last-tracked" if index == self._last_index else "extrapolated"
         return Anchor(se3_inverse(self._predict(index)), speed, kind)
 
