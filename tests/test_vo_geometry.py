@@ -9,7 +9,7 @@ from momentba_plugin.vo import triangulation as tri
 from momentba_plugin.vo import twoview as tv
 from momentba_plugin.vo.config import InitializerConfig
 from momentba_plugin.vo.initializer import initialize_two_view
-from momentba_plugin.vo.measurements import to_undistorted
+from momentba_plugin.vo.measurements import floored_information, to_undistorted
 
 K = (500.0, 480.0, 320.0, 240.0)
 
@@ -172,3 +172,17 @@ def test_unusable_covariances_are_flagged():
     _, out, info, ok = to_undistorted(cam, np.array([[10.0, 10], [20, 20], [30, 30]]), cov)
     assert ok.tolist() == [True, False, False]
     assert np.isfinite(info).all()
+
+
+def test_floored_information_is_the_inverse_of_the_widened_covariance():
+    # a sub-pixel anisotropic covariance (eigenvalues 0.01 and 0.5 px², rotated 30 deg) plus 1 px² I
+    c, s = np.cos(np.pi / 6), np.sin(np.pi / 6)
+    R = np.array([[c, -s], [s, c]])
+    cov = (R @ np.diag([0.01, 0.5]) @ R.T)[None]
+    info = floored_information(cov, 1.0)
+    # eigenvalues of the widened covariance are 1.01 and 1.5, with the same eigenvectors
+    np.testing.assert_allclose(info[0], R @ np.diag([1 / 1.01, 1 / 1.5]) @ R.T, rtol=1e-12)
+    np.testing.assert_allclose(floored_information(cov, 0.0)[0], np.linalg.inv(cov[0]), rtol=1e-9)
+    # a 0.5 px error along the tight axis: chi^2 25 with the tracker's covariance, passes with the floor
+    e = R @ np.array([0.5, 0.0])
+    assert e @ np.linalg.inv(cov[0]) @ e > 5.991 > e @ info[0] @ e

@@ -57,9 +57,10 @@ class InitializerConfig:
 class TrackingConfig:
     """Frame-to-frame tracking and pose-only optimisation."""
 
-    #: what the tracker matches each frame against: "keyframe" (the newest keyframe, or the
-    #: initialisation's reference frame: no drift along a track) or "previous" (the last frame:
-    #: smaller appearance change under fast motion, but positions drift along the track)
+    #: what the tracker matches each frame against: "previous" (the last frame: the motion and
+    #: appearance change of one frame; positions may drift along a track) or "keyframe" (the newest
+    #: keyframe, or the initialisation's reference frame: no drift, but on TartanAir hospital the
+    #: growing motion lost the map; 78 vs 184 of 189 frames tracked with ncc)
     match_against: str = "previous"
     min_inliers: int = 25
     huber: float = 5.991

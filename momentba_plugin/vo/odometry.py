@@ -3,9 +3,10 @@ tracker and the anisotropic BA.
 
 States: INITIALISING (tracks from a reference frame, two-view initialisation tried at every frame)
 and TRACKING (constant-velocity prediction, tracker, pose-only optimisation, keyframes with local
-mapping). Every frame the tracker matches the live tracks against the reference image (the newest
-keyframe, or the initialisation's reference frame; `tracking.match_against: previous` chains frame
-to frame instead), with search centres from the predicted pose: mapped tracks at their point's
+mapping). Every frame the tracker matches the live tracks against the previous frame (default,
+`tracking.match_against: previous`: image motion and appearance change stay those of one frame) or
+against the reference image (`keyframe`: the newest keyframe, or the initialisation's reference
+frame), with search centres from the predicted pose: mapped tracks at their point's
 projection, candidates at their last position moved by the predicted motion at the median depth. When tracking is lost the last tracked frame becomes the reference of a new
 initialisation, and the new map is placed at that frame's pose with the scale chosen so the first
 new motion has the last known speed. Frames between a reference and the frame that initialises get

@@ -1,8 +1,8 @@
 """The live feature tracks: one row per feature followed from frame to frame.
 
 ``track_id`` (increasing, so rows stay sorted), ``ref_uv_d`` the position in the reference image
-(the newest keyframe, or the initialisation's reference frame) in DISTORTED pixels: the tracker
-matches every frame against that image, so positions do not drift from frame to frame;
+(the newest keyframe, or the initialisation's reference frame) in DISTORTED pixels, used when the
+tracker matches against that image (``tracking.match_against: keyframe``);
 ``uv_d`` the position in the last frame (distorted px), ``uv`` the same point in undistorted pixels,
 ``cov`` / ``info`` its covariance / information in undistorted px² / px^-2 (from the last match),
 and ``point_id`` the map point it measures (-1 for a candidate track without one yet).
