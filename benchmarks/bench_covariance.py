@@ -123,7 +123,6 @@ def main(argv=None) -> int:
                     t = timings(lambda: covariance_from_response(C, valid=valid, **OPTS), args.repeats, inner)
                     rows.append((f"covariance_from_response with the border mask ({frac:.1%} cells masked), NCC maps", n, *t))
         ref, cur = noise_pair()
-        pts = ncc_maps(1)[2]
         pts = np.random.default_rng(1).uniform([40, 40], [600, 440], (1000, 2))
         t = timings(lambda: ncc_response_maps(ref, cur, pts + 0.3, pts + 1.0), max(3, args.repeats // 2), 1)
         rows.append(("ncc_response_maps (9x9 patch, 41x41 map, 640x480)", 1000, *t))

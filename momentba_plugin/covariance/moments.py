@@ -5,13 +5,15 @@ about the match, eigenvalues clamped.
     P(x)  = exp(C(x)/tau) G(x) / sum_Omega exp(C/tau) G        (masked cells: P = 0)
     Sigma = clamp_eig( sum_Omega P(x) (x - mu)(x - mu)^T )     (px^2)
 
-Evaluation, in three passes over the (N, H, W) maps besides the argmax:
-  1. E = exp(C/tau - max C/tau): one fused scale-and-shift (`torch.add` with alpha), then `exp_` in
-     place; the shift cancels in P, so it is exact, and keeps every E in (0, 1].
-  2. masked cells set to -inf before the exp (only when a mask is given).
-  3. every moment in two batched products: the window is separable, G = g_x(x) g_y(y), so
+Evaluation, in passes over the (N, H, W) maps (besides the argmax of the peak step):
+  1. logits = C/tau - max C/tau: one fused scale-and-shift (`torch.add` with alpha); the shift
+     cancels in P, so it is exact, and keeps every E <= 1;
+  2. the logits clamped in place at `logit_floor` (about -69 in float32): exp of anything lower is
+     (nearly) subnormal, and subnormal E costs ~20x in both exp and the products below;
+  3. masked cells set to -inf (only when a mask is given); then E = exp_ in place;
+  4. every moment from two batched products: the window is separable, G = g_x(x) g_y(y), so
      M_ab = sum_y g_y dy^a (sum_x E g_x dx^b)  (a, b in 0..2), contracted over rows first
-     (B_y (N, 3, H) @ E, then @ B_x (N, W, 3)), which is the cheaper order for MKL on CPU.
+     (B_y (N, 3, H) @ E, then @ B_x^T), the cheaper order for MKL on CPU.
 Each g is normalised to 1 at the grid point nearest mu (exact, it cancels) so a mu outside the map
 does not underflow. Rare maps (NaN, empty, possibly flat) are handled on the side, never in the
 main passes.
