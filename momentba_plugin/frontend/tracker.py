@@ -230,11 +230,11 @@ class SimilarityTracker:
         q_in = np.clip(q, m, np.maximum([w - 1 - m, h - 1 - m], m))
         start = centres / s + (q_in - q)
         resp, valid = self.backend.responses(ref.features, cur.features, level, q_in, start, R)
-        mu, peak, _ = subpixel_peak(torch.where(valid, resp, torch.full_like(resp, -torch.inf)), valid)
+        mu, peak, _ = subpixel_peak(resp, valid)  # over the valid cells; peak -inf where there are none
         found = (np.rint(start) + mu.double().numpy() - R - (q_in - q)) * s
         at_centre = torch.where(valid[:, R, R], resp[:, R, R], torch.full_like(peak, -torch.inf))
-        better = (peak - at_centre > self.options.coarse_margin).numpy()
-        usable = better & valid.flatten(1).any(1).numpy() & np.isfinite(found).all(1)
+        better = (peak - at_centre > self.options.coarse_margin).numpy()  # False where peak is -inf
+        usable = better & np.isfinite(peak.numpy()) & np.isfinite(found).all(1)
         return np.where(usable[:, None], found, centres)
 
     def _forward_backward(self, ref, cur, kps, matched, centres):
@@ -249,10 +249,10 @@ class SimilarityTracker:
             return np.full(len(kps), np.inf)
         start = matched - (centres - kps)
         resp, valid = self.backend.responses(cur.features, ref.features, 0, matched, start, R)
-        mu, _, _ = subpixel_peak(torch.where(valid, resp, torch.full_like(resp, -torch.inf)), valid)
+        mu, peak, _ = subpixel_peak(resp, valid)  # over the valid cells; peak -inf where there are none
         back = np.rint(start) + mu.double().numpy() - R
         err = np.linalg.norm(back - kps, axis=1)
-        return np.where(np.isfinite(err) & valid.flatten(1).any(1).numpy(), err, np.inf)
+        return np.where(np.isfinite(err) & np.isfinite(peak.numpy()), err, np.inf)
 
 @contextmanager
 def _torch_threads(n: int):
