@@ -3,8 +3,8 @@
     .venv/bin/python benchmarks/bench_frontend.py [--repeat 10] [--threads 1]
 
 A VO-like loop over a pair sequence: each frame is new (prepared once), the previous one is cached.
-Stages of SimilarityTracker.track (tracker.last_timings): network/pyramid of the new frame
-("prepare"), coarse-level searches, final 41x41 correlation maps, covariance (moments), reverse
+Stages of SimilarityTracker.track (tracker.last_timings): the new frame's pyramid and network
+(learned) or patch norms (ncc) ("prepare"), coarse-level searches, final 41x41 correlation maps, covariance (moments), reverse
 check, finish (validity gates, output arrays); detection (score map + NMS + grid) is timed
 separately, as the VO runs it on keyframes only. "full step" = the sum of those stages. Medians over
 --repeat frames. Images: blurred-noise texture (so 1000 keypoints exist), shifted 3 px per frame.
@@ -87,7 +87,7 @@ def main(argv=None):
         m = bench_classic(kind, imgs, args.features)
         print(f"| {kind} ({m['n']} kps) | - | - | - | - | - | - | **{m['full']:.1f}** | {m['detect']:.1f} |", flush=True)
     print(f"\nload average after: {os.getloadavg()[0]:.2f}")
-    print("\nfull step: learned/ncc = network or pyramid of the new frame + all searches + covariance + reverse check;"
+    print("\nfull step: learned/ncc = the new frame's pyramid + network or patch norms, all searches, covariance, reverse check, finish;"
           " orb = detect + describe + match; lk = forward + backward LK.")
 
 

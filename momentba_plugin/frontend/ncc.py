@@ -16,7 +16,8 @@ class NccSimilarity:
         self.patch_radius = int(patch_radius)
 
     def prepare(self, grey, levels: int):
-        return [NccImage(level, self.patch_radius) for level in build_pyramid(grey, levels)]
+        """Pyramid levels with their patch norms (every frame is searched as a current image)."""
+        return [NccImage(level, self.patch_radius, precompute=True) for level in build_pyramid(grey, levels)]
 
     def num_levels(self, prepared) -> int:
         return len(prepared)

@@ -57,12 +57,13 @@ def _radius(name: str, value) -> int:
 
 
 class NccImage:
-    """One image prepared for NCC with (2p+1)^2 patches: `grey` (H, W) float32 in [0, 1] and, on
-    first use, `inv_norm` (H, W) float32 = 1 / sqrt(sum over the patch centred on each pixel of
-    (I - mean I)^2), 0 where that patch leaves the image or is textureless. Keep one per image and
-    pyramid level to search it many times."""
+    """One image prepared for NCC with (2p+1)^2 patches: `grey` (H, W) float32 in [0, 1] and
+    `inv_norm` (H, W) float32 = 1 / sqrt(sum over the patch centred on each pixel of (I - mean I)^2),
+    0 where that patch leaves the image or is textureless (computed now with precompute=True, else
+    on first use, i.e. when the image is first searched). Keep one per image and pyramid level to
+    search it many times."""
 
-    def __init__(self, grey: np.ndarray, patch_radius: int = 4):
+    def __init__(self, grey: np.ndarray, patch_radius: int = 4, precompute: bool = False):
         self.grey = np.ascontiguousarray(grey, dtype=np.float32)
         if self.grey.ndim != 2:
             raise ConfigError(f"NccImage: expected a 2-D grey image, got shape {self.grey.shape}")
@@ -70,9 +71,12 @@ class NccImage:
         self.shape = self.grey.shape
         self.padded_grey = PaddedMap(self.grey, "edge")
         self._inv_norm: PaddedMap | None = None
+        if precompute:
+            self._inv_norm = PaddedMap(_inverse_patch_norm(self.grey, self.patch_radius), "zero")
 
     @property
     def inv_norm(self) -> PaddedMap:
+        """`inv_norm` as a PaddedMap (zero border) to cut windows from."""
         if self._inv_norm is None:
             self._inv_norm = PaddedMap(_inverse_patch_norm(self.grey, self.patch_radius), "zero")
         return self._inv_norm

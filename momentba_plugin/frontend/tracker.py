@@ -127,8 +127,8 @@ class SimilarityTracker:
         self.detector_options = DetectorOptions(num_features=num_features, nms_radius=opt.nms_radius,
                                                 border=opt.border, rel_threshold=opt.rel_threshold)
         self._cache: OrderedDict = OrderedDict()
-        #: seconds spent per stage by the last `track` call: prepare (pyramid + network of uncached
-        #: images), coarse (coarse-level searches), correlation (final maps), covariance, fb (reverse
+        #: seconds spent per stage by the last `track` call: prepare (pyramid + network or NCC patch
+        #: norms of uncached images), coarse (coarse-level searches), correlation (final maps), covariance, fb (reverse
         #: check), finish (validity gates and output arrays)
         self.last_timings: dict = {}
 
