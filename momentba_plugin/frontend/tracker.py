@@ -212,9 +212,10 @@ class SimilarityTracker:
             ok &= fb_error <= opt.fb_threshold
         ok &= _patch_std(ref.grey, kps, opt.patch_radius) > _MIN_PATCH_STD
         score = np.nan_to_num(score, nan=-1.0, posinf=-1.0, neginf=-1.0)
-        response = torch.where(valid, resp, torch.zeros_like(resp)).numpy()
+        response = resp.masked_fill_(~valid, 0.0).numpy()  # resp is this call's own tensor
+        result = TrackResult(matched, ok, cov.Sigma.double().numpy(), response, score, origin, flags, fb_error)
         lap("finish")
-        return TrackResult(matched, ok, cov.Sigma.double().numpy(), response, score, origin, flags, fb_error)
+        return result
 
     def _refine_centres(self, ref, cur, level, kps, centres):
         """One coarse level: search around centres/2^l; return the new full-resolution centres (the old
