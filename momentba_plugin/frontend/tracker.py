@@ -53,7 +53,11 @@ class TrackerOptions:
     half-size (None: search_radius; 8 is as selective, as a wrong forward match moves the reverse
     window away from the keypoint, and 6x cheaper) and tolerance, px (fb_threshold <= 0 disables the check). min_score: peak similarity of
     a valid track (None: the kind's default). tau: softmax temperature (None: the kind's calibrated
-    value). sigma_w, eig_min, eig_max: covariance window (px) and eigenvalue clamp (px^2).
+    value). sigma_w, eig_min, eig_max: covariance window (px) and eigenvalue clamp (px^2). eig_min
+    0.25 px^2 (0.5 px) is the floor of a match's localisation: below it the response shape says more
+    about the patch than about the match error, and the VO weighted by the raw, over-confident
+    covariances did worse than constant weights (eval/covariance_ablation.py; README, "Covariance
+    mode in the VO").
     patch_radius: NCC patch half-size. weights: folder with trained weights (None: the shipped ones).
     threads: torch threads during each detect/prepare/track call (set on entry, restored on exit;
     1: with other jobs on the two cores, 2 OpenMP threads made a track step 8-12x slower, see
@@ -72,7 +76,7 @@ class TrackerOptions:
     min_score: float | None = None
     tau: float | None = None
     sigma_w: float = 15.0
-    eig_min: float = 0.01
+    eig_min: float = 0.25
     eig_max: float = 100.0
     patch_radius: int = 4
     weights: str | None = None
