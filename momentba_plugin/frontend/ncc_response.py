@@ -99,14 +99,14 @@ class NccImage:
 def _inverse_patch_norm(grey: np.ndarray, p: int) -> np.ndarray:
     """(H, W) float32: 1 / sqrt(sum (I - mean I)^2) over the (2p+1)^2 patch centred on each pixel,
     from float64 box sums of I and I^2 (so the difference does not cancel); 0 where the patch leaves
-    the image or is textureless (energy <= _MIN_ENERGY)."""
+    the image or is textureless (energy <= _MIN_ENERGY). OpenCV does the passes (half the time of
+    the same arithmetic in numpy)."""
     K = 2 * p + 1
-    g64 = grey.astype(np.float64)
-    box = cv2.boxFilter(g64, -1, (K, K), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    box_sq = cv2.sqrBoxFilter(g64, -1, (K, K), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    energy = (box_sq - box * box * (1.0 / (K * K))).astype(np.float32)
+    box = cv2.boxFilter(grey, cv2.CV_64F, (K, K), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    box_sq = cv2.sqrBoxFilter(grey, cv2.CV_64F, (K, K), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    energy = cv2.scaleAdd(np.multiply(box, box, out=box), -1.0 / (K * K), box_sq).astype(np.float32)
     blank = energy <= _MIN_ENERGY
-    out = 1.0 / np.sqrt(np.maximum(energy, _MIN_ENERGY, out=energy))
+    out = cv2.pow(np.maximum(energy, _MIN_ENERGY, out=energy), -0.5)
     out[blank] = 0.0
     out[:p], out[-p:], out[:, :p], out[:, -p:] = 0.0, 0.0, 0.0, 0.0
     return out
