@@ -113,9 +113,9 @@ def _inverse_patch_norm(grey: np.ndarray, p: int) -> np.ndarray:
 
 
 def sample_patches(image: torch.Tensor, points: np.ndarray, radius: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Bilinear (N, 2r+1, 2r+1) patches of image (H, W) around sub-pixel points (N, 2); and inside (N,)
-    (every sample lies within [0, W-1] x [0, H-1])."""
-    return NccImage(image.numpy(), radius).patches(points, radius)
+    """Bilinear (N, 2r+1, 2r+1) float32 patches of image (H, W) around sub-pixel points (N, 2); and
+    inside (N,) (every sample lies within [0, W-1] x [0, H-1]; outside it the edge pixels repeat)."""
+    return NccImage(image.detach().cpu().numpy(), radius).patches(points, radius)
 
 
 def ncc_maps(ref: NccImage, cur: NccImage, ref_points, centres, search_radius: int = 20):
@@ -126,7 +126,7 @@ def ncc_maps(ref: NccImage, cur: NccImage, ref_points, centres, search_radius: i
     pts = _points("ref_points", ref_points)
     n = pts.shape[0]
     ctr = _points("centres", centres, n)
-    S, K = 2 * R + 1, 2 * p + 1
+    S = 2 * R + 1
     if n == 0:
         return torch.zeros(0, S, S), torch.zeros(0, S, S, dtype=torch.bool)
 
