@@ -11,6 +11,8 @@ import cv2
 import numpy as np
 from numpy.lib.stride_tricks import as_strided
 
+from momentba_plugin.errors import ConfigError
+
 
 class PaddedMap:
     """A map (H, W) or (H, W, C) with a border of `pad` cells on each side, grown on demand.
@@ -21,7 +23,7 @@ class PaddedMap:
 
     def __init__(self, array: np.ndarray, mode: str):
         if mode not in ("edge", "zero"):
-            raise ValueError(f"PaddedMap mode {mode!r}: expected 'edge' or 'zero'")
+            raise ConfigError(f"PaddedMap mode {mode!r}: expected 'edge' or 'zero'")
         self.array = np.ascontiguousarray(array)
         self.mode = mode
         self.pad = 0
