@@ -3,7 +3,8 @@ with `evaluate_run` (RPE after Sim(3) alignment; r_rel deg/frame, t_rel m/frame)
 
 An experiment file is YAML with these keys (all but ``sequences`` optional)::
 
-    sequences:                 # list of {path, name?}; path: dataset folder or synthetic:SCENE:frames:seed
+    sequences:                 # list of {path, name?} or plain paths; path: dataset folder or
+                               # synthetic:SCENE[:frames[:seed]]; name (default: the folder's name) for tables
       - {path: ../../../shared/data/kitti_odometry, name: KITTI S1}
       - {path: "synthetic:hospital:60:0"}
     frontends: [ncc, learned]  # default [ncc]; orb runs once (its covariance model is fixed: "octave")
