@@ -1,9 +1,15 @@
 """Monocular two-view initialisation (ORB-SLAM's): homography and fundamental matrix scored in
 parallel, the model chosen by R_H = S_H / (S_H + S_F) > 0.45, the motion recovered from it, points
 triangulated with cheirality and Mahalanobis reprojection checks, and the result refused without
-enough parallax. When the model R_H chose cannot be reconstructed, the other is tried (a planar
+enough parallax or when a pure rotation explains nearly all its points. When the model R_H chose cannot be reconstructed, the other is tried (a planar
 scene with well calibrated covariances scores R_H just under 0.45, and its degenerate F gives no
 valid motion). View 1 is the world frame; the scale is set so the median depth in view 1 is 1.
+
+The rotation test guards the parallax test: the parallax of triangulated points is only as good as
+the motion's R. On the still EuRoC clip ORB's matches (exact re-detections at coarse octaves, a
+1 px shift at fine ones, 12 % mismatches, sigma^2 up to 28 px^2) gave an essential matrix whose R
+was 1 deg off the best pure rotation; the triangulation then turned that error into 1.15 deg of
+"parallax". Measured against the best pure rotation, 99 % of those points had not moved.
 """
 from __future__ import annotations
 
@@ -15,10 +21,14 @@ import numpy as np
 from momentba_plugin.geometry.lie import make_pose
 from momentba_plugin.vo import triangulation as tri
 from momentba_plugin.vo.config import InitializerConfig
-from momentba_plugin.vo.twoview import fit_models
+from momentba_plugin.vo.twoview import fit_models, fit_rotation, pair_information
 
 #: ORB-SLAM keeps a triangulated point only above this parallax (cos 0.99998 ~ 0.36 deg)
 MIN_POINT_PARALLAX_COS = 0.99998
+#: at least this fraction of a reconstruction's good points must move in a way no pure rotation
+#: explains (chi^2 2 dof); still or rotating cameras leave ~1 % (ORB on EuRoC's still clip, 1.3 %),
+#: the accepted initialisations on KITTI S1 and TartanAir hospital 16 % or more
+MIN_TRANSLATED_FRACTION = 0.1
 
 
 @dataclass
@@ -113,6 +123,18 @@ def _select(cands, n_inliers: int, model: str, cfg: InitializerConfig):
     return best, ""
 
 
+def _translation_observed(best: _Candidate, x1, x2, info, K, model: str, cfg: InitializerConfig) -> str:
+    """'' when enough of the candidate's good points need its translation, else the refusal reason;
+    info (N, 2, 2) is the pair information (px^-2) the models were scored with."""
+    g = best.good
+    _, explained = fit_rotation(x1[g], x2[g], info[g], K, cfg.chi2_2dof)
+    translated = 1.0 - explained.mean()
+    if translated < MIN_TRANSLATED_FRACTION:
+        return (f"{model}: a pure rotation explains {explained.sum()} of {g.sum()} good points "
+                f"({translated:.1%} translated < {MIN_TRANSLATED_FRACTION:.0%})")
+    return ""
+
+
 def initialize_two_view(x1, x2, info1, info2, K, cfg: InitializerConfig = InitializerConfig()) -> Initialization:
     """Initialise from N matches: undistorted pixels x1, x2 (N, 2) of views 1 and 2 with their
     information matrices info1, info2 (N, 2, 2) (px^-2); K = (fx, fy, cx, cy)."""
@@ -125,6 +147,7 @@ def initialize_two_view(x1, x2, info1, info2, K, cfg: InitializerConfig = Initia
                               chi2_2dof=cfg.chi2_2dof, chi2_1dof=cfg.chi2_1dof)
     total = fit_h.score + fit_f.score
     ratio = fit_h.score / total if total > 0 else 1.0
+    info_pair = pair_information(info1, info2)
     fits = {"homography": (fit_h, _homography_motions), "essential": (fit_f, _essential_motions)}
     order = ["homography", "essential"] if ratio > cfg.homography_ratio else ["essential", "homography"]
     reasons, parallaxes = [], []
@@ -133,7 +156,10 @@ def initialize_two_view(x1, x2, info1, info2, K, cfg: InitializerConfig = Initia
         cands = [_check_motion(R, t, x1, x2, info1, info2, K, fit.inliers, cfg) for R, t in motions(fit.M, K)]
         best, reason = _select(cands, int(fit.inliers.sum()), model, cfg)
         if best is not None:
-            break
+            reason = _translation_observed(best, x1, x2, info_pair, K, model, cfg)
+            if not reason:
+                break
+            best = None
         reasons.append(reason)
         parallaxes.append(max((c.parallax_deg for c in cands), default=0.0))
     if best is None:

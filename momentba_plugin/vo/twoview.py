@@ -8,12 +8,17 @@ for F the 1-dof distance to the epipolar line, whose variance is n^T Sigma n / |
 normal n. The error of a match carries the noise of both points: with transfer Jacobians close to
 the identity (the small baselines of initialisation) its covariance is Sigma_1 + Sigma_2, so both
 directions use ``info = (Sigma_1 + Sigma_2)^-1`` (`pair_information`).
+
+The third model, a pure rotation (x2 ~ K R K^-1 x1, R = I for a still camera), is the null
+hypothesis of the parallax test: the matches it explains carry no evidence of translation.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+from momentba_plugin.vo.triangulation import normalised
 
 
 @dataclass
@@ -171,3 +176,43 @@ def fit_models(x1, x2, info1, info2, *, iterations: int, rng, chi2_2dof: float, 
         fits.append(_refine(ModelFit(M, float(s_all[0]), inl[0]), hyp, chi2_fn, x1, x2, info1, info2, th, chi2_2dof,
                             refine_rounds))
     return fits[0], fits[1]
+
+
+def _bearings(uv: np.ndarray, K) -> np.ndarray:
+    """(N, 3) unit viewing rays in the camera frame of undistorted pixels (N, 2)."""
+    b = np.column_stack([normalised(uv, K), np.ones(len(uv))])
+    return b / np.linalg.norm(b, axis=1, keepdims=True)
+
+
+def rotation_chi2(R: np.ndarray, x1, x2, info, K) -> np.ndarray:
+    """chi^2 (N,) of x2 against x1 moved by the pure rotation R = R_21 (view 1 -> view 2), i.e.
+    transferred by the infinite homography K R K^-1; info (N, 2, 2) px^-2 (`pair_information`)."""
+    Kmat = np.array([[K[0], 0, K[2]], [0, K[1], K[3]], [0, 0, 1.0]])
+    p = _homogeneous(x1) @ (Kmat @ R @ np.linalg.inv(Kmat)).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = quadratic_form((x2 - p[:, :2] / p[:, 2:])[None], info)[0]
+    return np.where(np.isfinite(c), c, np.inf)
+
+
+def fit_rotation(x1, x2, info, K, threshold: float, rounds: int = 5):
+    """(R (3, 3), explained (N,) bool): the pure rotation R_21 that best explains the matches (no
+    translation, e.g. a still or rotating camera) and the matches it explains within chi^2 <
+    threshold. Least squares on the unit rays (Kabsch), refit on the explained matches (mismatches
+    bias the first fit) while that explains more of them."""
+    b1, b2 = _bearings(x1, K), _bearings(x2, K)
+
+    def kabsch(sel):
+        U, _, Vt = np.linalg.svd(b2[sel].T @ b1[sel])
+        return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+    R = kabsch(np.ones(len(x1), bool))
+    explained = rotation_chi2(R, x1, x2, info, K) < threshold
+    for _ in range(rounds):
+        if explained.sum() < 3:
+            break
+        R_new = kabsch(explained)
+        e_new = rotation_chi2(R_new, x1, x2, info, K) < threshold
+        if e_new.sum() <= explained.sum():
+            break
+        R, explained = R_new, e_new
+    return R, explained
