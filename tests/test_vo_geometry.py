@@ -138,6 +138,53 @@ def test_no_parallax_is_refused(motion):
         assert not r.ok and r.reason
 
 
+def orb_like_still_matches(rng, n=400, mismatch=0.12):
+    """A still camera seen through ORB: each corner re-detected on its pyramid level's grid
+    (1.2^octave px), sigma^2 = 1.2^(2 octave) px^2 (+1 px^2 floor), and a share of gross mismatches."""
+    x = project(np.eye(4), scene(rng, n))
+    grid = 1.2 ** rng.integers(0, 8, n)
+    x1 = np.round(x / grid[:, None]) * grid[:, None]
+    x2 = np.round((x + rng.normal(0, 0.3, (n, 2))) / grid[:, None]) * grid[:, None]
+    bad = rng.random(n) < mismatch
+    x2[bad] += rng.uniform(-60, 60, (bad.sum(), 2))
+    info = floored_information((grid**2)[:, None, None] * np.eye(2), 1.0)
+    return x1, x2, info
+
+
+def test_still_camera_with_orb_like_noise_and_mismatches_is_refused():
+    for seed in range(10):
+        x1, x2, info = orb_like_still_matches(np.random.default_rng(100 + seed))
+        r = initialize_two_view(x1, x2, info, info, K)
+        assert not r.ok and r.reason
+
+
+def test_fit_rotation_recovers_a_pure_rotation_despite_mismatches():
+    rng = np.random.default_rng(7)
+    X = scene(rng, 200)
+    T2 = se3_exp(np.array([0, 0, 0, 0.02, -0.03, 0.01]))
+    x1, x2 = project(np.eye(4), X), project(T2, X) + rng.normal(0, 0.3, (200, 2))
+    x2[:30] += rng.uniform(20, 60, (30, 2)) * rng.choice([-1, 1], (30, 2))
+    info = np.broadcast_to(np.eye(2) / 0.3**2, (200, 2, 2)).copy()
+    R, explained = tv.fit_rotation(x1, x2, info, K, 5.991)
+    assert np.degrees(rotation_angle(R.T @ T2[:3, :3])) < 0.05  # 0.3 px at f = 500 px is 0.034 deg per point
+    assert not explained[:30].any() and explained[30:].mean() > 0.9
+
+
+def test_fit_rotation_does_not_explain_translation_parallax():
+    # the general scene moved by MOTION (0.35 m sideways at 2.5-8 m depth): no rotation explains it
+    x1, x2, info, _, _ = two_views(np.random.default_rng(8), MOTION)
+    _, explained = tv.fit_rotation(x1, x2, info, K, 5.991)
+    assert explained.mean() < 0.2
+
+
+def test_rotation_chi2_is_zero_for_the_infinite_homography_transfer():
+    rng = np.random.default_rng(9)
+    X = scene(rng, 50)
+    T2 = se3_exp(np.array([0, 0, 0, 0.05, 0.02, -0.04]))
+    info = np.broadcast_to(np.eye(2), (50, 2, 2)).copy()
+    assert np.allclose(tv.rotation_chi2(T2[None, :3, :3], project(np.eye(4), X), project(T2, X), info, K), 0, atol=1e-12)
+
+
 def test_too_few_matches_refused():
     rng = np.random.default_rng(6)
     x1, x2, info, _, _ = two_views(rng, MOTION, n=40)

@@ -12,9 +12,11 @@ from momentba_plugin.vo.runner import run_sequence
 pytestmark = pytest.mark.slow
 
 
-def test_euroc_stationary_clip_does_not_initialise(tmp_path):
+@pytest.mark.parametrize("frontend", ["ncc", "orb", "learned"])
+def test_euroc_stationary_clip_does_not_initialise(tmp_path, frontend):
     seq = load_sequence(data_path("euroc_V1_01_micro"))
-    summary = run_sequence(seq, tmp_path, VOConfig(), quiet=True)
+    # ORB's octave-quantised keypoints and mismatches once faked 1.15 deg of parallax (54 frames "tracked")
+    summary = run_sequence(seq, tmp_path, VOConfig().with_frontend(frontend), quiet=True)
     # the drone stands still (<= 3.4 mm): no two-view initialisation may pass the parallax test
     assert summary["frames_tracked"] == 0 and summary["maps"] == []
     assert summary["counters"]["init_attempts"] > 50

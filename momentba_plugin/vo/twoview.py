@@ -185,34 +185,39 @@ def _bearings(uv: np.ndarray, K) -> np.ndarray:
 
 
 def rotation_chi2(R: np.ndarray, x1, x2, info, K) -> np.ndarray:
-    """chi^2 (N,) of x2 against x1 moved by the pure rotation R = R_21 (view 1 -> view 2), i.e.
-    transferred by the infinite homography K R K^-1; info (N, 2, 2) px^-2 (`pair_information`)."""
+    """chi^2 (S, N) of x2 against x1 moved by pure rotations R = R_21 (S, 3, 3) (view 1 -> view 2),
+    i.e. transferred by the infinite homography K R K^-1; info (N, 2, 2) px^-2 (`pair_information`)."""
     Kmat = np.array([[K[0], 0, K[2]], [0, K[1], K[3]], [0, 0, 1.0]])
-    p = _homogeneous(x1) @ (Kmat @ R @ np.linalg.inv(Kmat)).T
+    p = (Kmat @ R @ np.linalg.inv(Kmat) @ _homogeneous(x1).T).transpose(0, 2, 1)
     with np.errstate(divide="ignore", invalid="ignore"):
-        c = quadratic_form((x2 - p[:, :2] / p[:, 2:])[None], info)[0]
+        c = quadratic_form(x2[None] - p[..., :2] / p[..., 2:], info)
     return np.where(np.isfinite(c), c, np.inf)
 
 
-def fit_rotation(x1, x2, info, K, threshold: float, rounds: int = 5):
-    """(R (3, 3), explained (N,) bool): the pure rotation R_21 that best explains the matches (no
-    translation, e.g. a still or rotating camera) and the matches it explains within chi^2 <
-    threshold. Least squares on the unit rays (Kabsch), refit on the explained matches (mismatches
-    bias the first fit) while that explains more of them."""
+def _kabsch(b1: np.ndarray, b2: np.ndarray) -> np.ndarray:
+    """(S, 3, 3) rotations R minimising sum |b2 - R b1|^2 over each set of rays b1, b2 (S, k, 3)."""
+    U, _, Vt = np.linalg.svd(b2.transpose(0, 2, 1) @ b1)
+    D = np.ones((len(U), 3))
+    D[:, 2] = np.linalg.det(U @ Vt)
+    return (U * D[:, None, :]) @ Vt
+
+
+def fit_rotation(x1, x2, info, K, threshold: float, *, hypotheses: int = 100, rounds: int = 3, seed: int = 0):
+    """(R (3, 3), explained (N,) bool): the pure rotation R_21 (no translation: a still or only
+    rotating camera) that explains the most matches within chi^2 < threshold, and those matches.
+    RANSAC over 2-match minimal sets (Kabsch on the unit rays), the best refit on what it explains."""
     b1, b2 = _bearings(x1, K), _bearings(x2, K)
-
-    def kabsch(sel):
-        U, _, Vt = np.linalg.svd(b2[sel].T @ b1[sel])
-        return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-
-    R = kabsch(np.ones(len(x1), bool))
-    explained = rotation_chi2(R, x1, x2, info, K) < threshold
+    sets = minimal_sets(len(x1), hypotheses, 2, np.random.default_rng(seed)) if len(x1) > 2 else np.arange(len(x1))[None]
+    Rs = _kabsch(b1[sets], b2[sets])
+    counts = (rotation_chi2(Rs, x1, x2, info, K) < threshold).sum(1)
+    R = Rs[int(np.argmax(counts))]
+    explained = rotation_chi2(R[None], x1, x2, info, K)[0] < threshold
     for _ in range(rounds):
-        if explained.sum() < 3:
+        if explained.sum() < 2:
             break
-        R_new = kabsch(explained)
-        e_new = rotation_chi2(R_new, x1, x2, info, K) < threshold
-        if e_new.sum() <= explained.sum():
+        R_new = _kabsch(b1[explained][None], b2[explained][None])[0]
+        e_new = rotation_chi2(R_new[None], x1, x2, info, K)[0] < threshold
+        if e_new.sum() < explained.sum():
             break
         R, explained = R_new, e_new
     return R, explained
