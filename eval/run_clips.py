@@ -1,7 +1,7 @@
 """The README results table: `momentba run` on the shared clips and a synthetic sequence, for each
 front-end and covariance mode, scored with the project's RPE (delta 1, Sim(3)); the OpenCV
 two-view reference (eval/opencv_vo_reference.py) beside it. A command-line front for
-`momentba_plugin.vo.experiment` (what `momentba eval` runs; eval/configs/shared_clips.yaml is
+`momentba_plugin.vo.experiment` (what `momentba eval` runs; eval/experiments/shared_clips.yaml is
 the same experiment as a file).
 
     python eval/run_clips.py [--clips kitti tartanair euroc synthetic] [--frontends ncc orb learned]

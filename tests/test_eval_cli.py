@@ -167,8 +167,8 @@ def test_orb_runs_once_per_sequence(tmp_path):
 def test_shipped_experiments_load(shared_data):
     from pathlib import Path
 
-    configs = Path(__file__).resolve().parents[1] / "eval" / "configs"
-    example = load_experiment(configs / "example_experiment.yaml")
+    configs = Path(__file__).resolve().parents[1] / "eval" / "experiments"
+    example = load_experiment(configs / "example.yaml")
     assert [s.path for s in example.sequences] == ["synthetic:hospital:60:0", "synthetic:room:60:0"]
     clips = load_experiment(configs / "shared_clips.yaml")
     for spec, folder in zip(clips.sequences, ("kitti_odometry", "tartanair_hospital_P000", "euroc_V1_01_micro")):

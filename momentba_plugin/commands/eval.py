@@ -15,14 +15,14 @@ Writes DIR/<sequence>/<frontend>_<covariance>/ (trajectory.txt, keyframes.txt, r
 `momentba run`), DIR/results.json and DIR/results.md, and prints the table: a row per sequence,
 a column per front-end and covariance mode, cells r_rel deg/frame / t_rel m/frame (frames
 tracked), then the r_rel change anisotropic vs constant. A finished run folder (same settings)
-is scored without re-running unless --force. Examples: eval/configs/example_experiment.yaml,
-eval/configs/shared_clips.yaml. See `momentba_plugin.vo.experiment`.
+is scored without re-running unless --force. Examples: eval/experiments/example.yaml,
+eval/experiments/shared_clips.yaml. See `momentba_plugin.vo.experiment`.
 """
 from __future__ import annotations
 
 
 def add_arguments(parser):
-    parser.add_argument("config", metavar="CONFIG", help="experiment YAML (see eval/configs/example_experiment.yaml)")
+    parser.add_argument("config", metavar="CONFIG", help="experiment YAML (see eval/experiments/example.yaml)")
     parser.add_argument("--out", required=True, help="output folder (created)")
     parser.add_argument("--workers", type=int, default=1,
                         help="run independent jobs in N processes (default 1: sequential)")

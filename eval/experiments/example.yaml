@@ -1,4 +1,4 @@
-# momentba eval eval/configs/example_experiment.yaml --out eval_out/example
+# momentba eval eval/experiments/example.yaml --out eval_out/example
 # An experiment: every sequence x front-end x covariance mode is one run of `momentba run`.
 # Relative paths are taken from this file's folder; unknown keys are an error.
 sequences:                       # path: dataset folder or synthetic:SCENE[:frames[:seed]]; name: for tables

@@ -1,5 +1,5 @@
 # The README's shared-clips table:
-#   momentba eval eval/configs/shared_clips.yaml --out eval_out/shared_clips --workers 2
+#   momentba eval eval/experiments/shared_clips.yaml --out eval_out/shared_clips --workers 2
 # Paths are relative to this file (the shared data sits beside the project at ../shared/data).
 sequences:
   - {path: ../../../shared/data/kitti_odometry, name: KITTI S1}
@@ -7,5 +7,5 @@ sequences:
   - {path: ../../../shared/data/euroc_V1_01_micro, name: EuRoC V1_01 micro}
 frontends: [ncc, learned, orb]
 covariances: [constant, anisotropic]
-vo_config: default.yaml
+vo_config: ../configs/default.yaml
 delta: 1
