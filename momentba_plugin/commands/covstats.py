@@ -235,14 +235,10 @@ def save_histograms(stats: dict, label, path: Path, title: str) -> None:
 
 def load_calibration(path) -> dict:
     """The tau.yaml of `momentba calibrate` as a dict; ConfigError naming the file otherwise."""
-    import yaml
-
     from momentba_plugin.errors import ConfigError
+    from momentba_plugin.yamlfile import read_yaml
 
-    try:
-        data = yaml.safe_load(Path(path).read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise ConfigError(f"calibration {path}: cannot read ({exc})") from None
+    data = read_yaml(path, "calibration file")
     if not isinstance(data, dict) or "tau" not in data:
         raise ConfigError(f"calibration {path}: expected a mapping with a 'tau' field")
     return data

@@ -25,18 +25,13 @@ def add_arguments(parser):
 def run(args) -> int:
     import sys
 
-    import yaml
-
     from momentba_plugin.errors import ConfigError
     from momentba_plugin.train.descriptors import TrainConfig, train, write_config
+    from momentba_plugin.yamlfile import read_yaml
 
     overrides = {}
     if args.config:
-        try:
-            with open(args.config) as f:
-                overrides = yaml.safe_load(f) or {}
-        except OSError as exc:
-            raise ConfigError(f"--config {args.config}: cannot read ({exc})") from exc
+        overrides = read_yaml(args.config, "--config training file") or {}
         if not isinstance(overrides, dict):
             raise ConfigError(f"--config {args.config}: expected a mapping of TrainConfig fields")
     if args.short:

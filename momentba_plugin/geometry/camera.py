@@ -388,18 +388,9 @@ class PinholeCamera:
     @classmethod
     def from_yaml(cls, path) -> "PinholeCamera":
         """Camera from a camera.yaml file (the `to_dict` keys); ConfigError naming the file otherwise."""
-        import yaml
+        from momentba_plugin.yamlfile import read_yaml
 
-        path = Path(path)
-        try:
-            text = path.read_text()
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read camera file ({exc.strerror or exc})") from None
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({exc})") from None
-        return cls.from_dict(data, source=str(path))
+        return cls.from_dict(read_yaml(path, "camera file"), source=str(Path(path)))
 
     def to_yaml(self, path) -> None:
         """Write the camera as camera.yaml (`to_dict` keys)."""

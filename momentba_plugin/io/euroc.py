@@ -15,7 +15,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from momentba_plugin.errors import DatasetError, GeometryError
 from momentba_plugin.geometry.lie import check_pose
@@ -24,6 +23,7 @@ from momentba_plugin.io.calibration import make_camera
 from momentba_plugin.io.images import FrameReader, check_image_size
 from momentba_plugin.io.textfile import read_file_list
 from momentba_plugin.io.trajectory import groundtruth_at, read_euroc_csv, read_tum
+from momentba_plugin.yamlfile import read_yaml
 
 GT_FOLDER = "state_groundtruth_estimate0"
 GT_FILES = ("data.csv", "groundtruth_tum.txt")
@@ -44,15 +44,7 @@ def find_mav0(path) -> Path:
 def _load_sensor_yaml(path: Path) -> dict:
     if not path.is_file():
         raise DatasetError(f"EuRoC camera calibration not found: {path}")
-    # OpenCV-style YAML starts with a '%YAML:1.0' directive that pyyaml rejects: drop it.
-    text = "\n".join(line for line in path.read_text().splitlines() if not line.startswith("%YAML"))
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise DatasetError(f"EuRoC camera calibration {path} is not valid YAML: {exc}") from exc
-    if not isinstance(data, dict):
-        raise DatasetError(f"EuRoC camera calibration {path} is not a YAML mapping")
-    return data
+    return read_yaml(path, "EuRoC camera calibration", error=DatasetError, mapping=True, opencv=True)
 
 
 def _field(data: dict, key: str, length: int, path: Path) -> list:

@@ -199,15 +199,6 @@ def config_from_dict(data: dict, source: str = "<dict>") -> VOConfig:
 
 def load_config(path) -> VOConfig:
     """VOConfig from a YAML file (see the module docstring)."""
-    import yaml
+    from momentba_plugin.yamlfile import read_yaml
 
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read the config file ({exc.strerror or exc})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{p}: not valid YAML ({exc})") from None
-    return config_from_dict(data, str(p))
+    return config_from_dict(read_yaml(path, "config file"), str(Path(path)))

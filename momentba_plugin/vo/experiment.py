@@ -170,16 +170,10 @@ def experiment_from_dict(data, source: str = "<dict>", base_dir=None) -> Experim
 
 def load_experiment(path) -> Experiment:
     """Experiment from a YAML file; relative paths in it are taken from the file's folder."""
-    import yaml
+    from momentba_plugin.yamlfile import read_yaml
 
     p = Path(path)
-    try:
-        data = yaml.safe_load(p.read_text())
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read the experiment file ({exc.strerror or exc})") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{p}: not valid YAML ({exc})") from None
-    return experiment_from_dict(data, str(p), p.resolve().parent)
+    return experiment_from_dict(read_yaml(p, "experiment file"), str(p), p.resolve().parent)
 
 
 def plan_jobs(exp: Experiment, out) -> list:
