@@ -52,3 +52,17 @@ def _as_float(img: np.ndarray, name: str) -> np.ndarray:
             out = out * (1.0 / 255.0)
         return out
     raise ConfigError(f"{name}: unsupported dtype {img.dtype} (expected uint8, uint16, bool or float)")
+
+
+def check_points(name: str, pts, n: int | None = None) -> np.ndarray:
+    """Pixel positions (N, 2) float64 (x = column, y = row, px); an empty input is a valid (0, 2).
+    ConfigError naming `name` for a wrong shape (or a count other than n) and for NaN/inf."""
+    arr = np.asarray(pts, dtype=np.float64)
+    if arr.size == 0 and n in (None, 0):
+        return np.zeros((0, 2))
+    if arr.ndim != 2 or arr.shape[1] != 2 or (n is not None and arr.shape[0] != n):
+        want = f"({n}, 2)" if n is not None else "(N, 2)"
+        raise ConfigError(f"{name}: expected shape {want} (x = column, y = row, px), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ConfigError(f"{name}: contains NaN or infinite coordinates")
+    return arr

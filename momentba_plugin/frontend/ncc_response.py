@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 
 from momentba_plugin.errors import ConfigError
-from momentba_plugin.frontend.image import to_grey_float32
+from momentba_plugin.frontend.image import check_points, to_grey_float32
 from momentba_plugin.frontend.windows import PaddedMap
 
 #: patch energy (intensity^2 in [0, 1] units, summed over the patch) below which a patch counts as textureless
@@ -37,16 +37,6 @@ _MIN_ENERGY = 1e-10
 def response_origin(centres, search_radius: int = 20) -> np.ndarray:
     """Image position (x, y) of map cell (0, 0) for search centres (N, 2): rint(centre) - R (int64)."""
     return np.rint(np.asarray(centres, dtype=np.float64)).astype(np.int64) - int(search_radius)
-
-
-def _points(name: str, pts, n: int | None = None) -> np.ndarray:
-    arr = np.asarray(pts, dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] != 2 or (n is not None and arr.shape[0] != n):
-        want = f"({n}, 2)" if n is not None else "(N, 2)"
-        raise ConfigError(f"{name}: expected shape {want} (x = column, y = row, px), got {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ConfigError(f"{name}: contains NaN or infinite coordinates")
-    return arr
 
 
 def _radius(name: str, value) -> int:
@@ -123,9 +113,9 @@ def ncc_maps(ref: NccImage, cur: NccImage, ref_points, centres, search_radius: i
     if ref.patch_radius != cur.patch_radius:
         raise ConfigError(f"ncc_maps: patch radii differ (ref {ref.patch_radius}, cur {cur.patch_radius})")
     p, R = ref.patch_radius, _radius("search_radius", search_radius)
-    pts = _points("ref_points", ref_points)
+    pts = check_points("ref_points", ref_points)
     n = pts.shape[0]
-    ctr = _points("centres", centres, n)
+    ctr = check_points("centres", centres, n)
     S = 2 * R + 1
     if n == 0:
         return torch.zeros(0, S, S), torch.zeros(0, S, S, dtype=torch.bool)

@@ -33,7 +33,7 @@ import torch
 from momentba_plugin.covariance import CovFlag, make_covariance, subpixel_peak
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.detector import DetectorOptions, select_keypoints, shi_tomasi_score
-from momentba_plugin.frontend.image import to_grey_float32
+from momentba_plugin.frontend.image import check_points, to_grey_float32
 from momentba_plugin.frontend.result import TrackResult
 
 log = logging.getLogger(__name__)
@@ -190,8 +190,8 @@ class SimilarityTracker:
         ref = self.prepare(ref_image, "ref_image")
         cur = self.prepare(cur_image, "cur_image")
         lap("prepare")
-        kps = _points("ref_kps", ref_kps)
-        centres = kps.copy() if predicted is None else _points("predicted", predicted, len(kps))
+        kps = check_points("ref_kps", ref_kps)
+        centres = kps.copy() if predicted is None else check_points("predicted", predicted, len(kps))
         size = 2 * opt.search_radius + 1
         if len(kps) == 0:
             return TrackResult.empty(size)
@@ -286,13 +286,3 @@ def _patch_std(grey, pts, radius) -> np.ndarray:
     return grey[rows, cols].reshape(len(pts), -1).std(axis=1)
 
 
-def _points(name, pts, n=None) -> np.ndarray:
-    arr = np.asarray(pts, dtype=np.float64)
-    if arr.size == 0 and n in (None, 0):
-        return np.zeros((0, 2))
-    if arr.ndim != 2 or arr.shape[1] != 2 or (n is not None and arr.shape[0] != n):
-        want = f"({n}, 2)" if n is not None else "(N, 2)"
-        raise ConfigError(f"{name}: expected shape {want} (u, v) px, got {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ConfigError(f"{name}: contains NaN or infinite coordinates")
-    return arr
