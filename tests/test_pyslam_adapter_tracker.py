@@ -173,3 +173,18 @@ def test_double_num_features(tracker):
     assert tracker.num_features == 2 * n
     tracker.set_normal_num_features()
     assert tracker.num_features == n
+
+
+def test_learned_config_tracks_with_the_shipped_weights(images):
+    """MOMENTBA_LEARNED (the shipped network) behind pyslam's interface: unit float32 descriptors
+    of the network's width, and tracks that recover the known shift."""
+    from adapters.pyslam.config import MOMENTBA_LEARNED
+
+    img, shifted = images
+    learned = build_tracker(**dict(MOMENTBA_LEARNED, num_features=120))
+    kps, des = learned.detectAndCompute(img)
+    assert len(kps) > 30 and des.dtype == np.float32 and des.shape[0] == len(kps)
+    np.testing.assert_allclose(np.linalg.norm(des, axis=1), 1.0, atol=1e-5)
+    res = learned.track(img, shifted, np.array([k.pt for k in kps]), des)
+    err = np.linalg.norm(res.kps_cur_matched - res.kps_ref_matched - SHIFT, axis=1)
+    assert len(res.idxs_ref) > 0.7 * len(kps) and (err < 1.0).mean() > 0.9
