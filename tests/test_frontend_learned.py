@@ -82,3 +82,36 @@ def test_inference_path_equals_the_training_forward(shape):
     assert score.shape == tuple(desc.shape[-2:]) and rows.shape == (score.size, desc.shape[1])
     np.testing.assert_allclose(score, logits[0, 0].numpy(), atol=1e-5)
     np.testing.assert_allclose(rows, channels_last_unit(desc), atol=1e-5)
+
+
+def low_texture_image(h=240, w=320, seed=7):
+    """Smooth grey with faint blobs: Shi-Tomasi about 1e-5..1e-4 (trackable, below min_texture 1e-4)
+    nearly everywhere, so a detector gated at min_texture alone finds almost nothing."""
+    rng = np.random.default_rng(seed)
+    noise = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), 2.0)
+    return (0.5 + 0.3 * (noise - noise.mean())).astype(np.float32)
+
+
+def test_learned_fills_low_texture_cells_up_to_num_features(tracker):
+    from momentba_plugin.frontend.detector import shi_tomasi_score
+
+    img = low_texture_image()
+    texture = shi_tomasi_score(img)
+    assert np.mean(texture > 1e-4) < 0.01 and np.mean(texture > 1e-5) > 0.2  # the regime described above
+    n = tracker.detector_options.num_features
+    kps = tracker.detect(img)
+    assert len(kps) >= 0.9 * n
+    # spread: every cell of a 4x4 grid over the image gets keypoints
+    h, w = img.shape
+    cells = np.unique((kps[:, 1] // (h / 4)).astype(int) * 4 + (kps[:, 0] // (w / 4)).astype(int))
+    assert len(cells) == 16
+    # with the fill switched off only the min_texture-gated score head remains (few points)
+    gated_only = SimilarityTracker("learned", num_features=n, fill_texture=None).detect(img)
+    assert len(gated_only) < 0.5 * n
+    # a blank image still gives none, fill or not
+    assert tracker.detect(np.full((120, 160), 0.5, np.float32)).shape == (0, 2)
+
+
+def test_fill_texture_must_be_a_number():
+    with pytest.raises(ConfigError, match="fill_texture"):
+        SimilarityTracker("learned", fill_texture="3e-5")  # what YAML 1.1 makes of 3e-5

@@ -40,22 +40,47 @@ def shi_tomasi_score(grey: np.ndarray, block_size: int = 5) -> np.ndarray:
 
 
 def select_keypoints(score: np.ndarray, image_shape, options: DetectorOptions, *, mask=None,
-                     stride: int = 1) -> np.ndarray:
+                     stride: int = 1, fill: np.ndarray | None = None) -> np.ndarray:
     """Pick up to `options.num_features` keypoints (K, 2) float64 (u, v) in image pixels.
 
     score: (h, w) map whose cell (j, i) is image pixel (stride*i, stride*j).
     image_shape: (H, W) of the image. mask: optional (H, W) bool, True where keypoints are allowed.
     Points are ranked within grid cells of about sqrt(H*W/N) px: every cell's best first, then every
     cell's second best, and so on (ties by score), so the spread is uniform where texture allows.
+    fill: optional (H, W) full-resolution map (e.g. Shi-Tomasi, already zero below its own floor)
+    whose maxima are used only in grid cells where `score` has no candidate, as ORB-SLAM lowers its
+    FAST threshold in cells that found none; at equal rank a `score` point goes before a fill point.
+    nms_radius is in image px (divided by stride, rounded up, on the score map).
     """
     H, W = int(image_shape[0]), int(image_shape[1])
     n_wanted = int(options.num_features)
     score = np.asarray(score, dtype=np.float32)
     if n_wanted == 0 or score.size == 0:
         return np.zeros((0, 2))
-    peak = float(score.max())
-    threshold = max(options.abs_threshold, options.rel_threshold * peak)
-    r = int(options.nms_radius)
+    u, v, s = _candidates(score, (H, W), options, mask, stride)
+    is_fill = np.zeros(u.size, bool)
+    if fill is not None:
+        fill = np.asarray(fill, dtype=np.float32)
+        if fill.shape != (H, W):
+            raise ConfigError(f"fill: expected shape {(H, W)} (the image's), got {fill.shape}")
+        fu, fv, fs = _candidates(fill, (H, W), options, mask, 1, relative=False)
+        cell_of = _cell_ids(H, W, n_wanted)
+        empty = ~np.isin(cell_of(fu, fv), cell_of(u, v))
+        u, v, s = np.r_[u, fu[empty]], np.r_[v, fv[empty]], np.r_[s, fs[empty]]
+        is_fill = np.r_[is_fill, np.ones(int(empty.sum()), bool)]
+    if u.size == 0:
+        return np.zeros((0, 2))
+    order = _grid_spread_order(_cell_ids(H, W, n_wanted)(u, v), s, is_fill, n_wanted)
+    return np.stack([u[order], v[order]], axis=1)
+
+
+def _candidates(score, image_shape, options, mask, stride, relative=True):
+    """(u, v, score) of the score map's local maxima above the thresholds (rel_threshold only where
+    `relative`), inside the border and the mask; u, v in image px (float64)."""
+    H, W = image_shape
+    rel = options.rel_threshold if relative else 0.0
+    threshold = max(options.abs_threshold, rel * float(score.max()))
+    r = int(np.ceil(int(options.nms_radius) / stride))
     if r > 0:
         dilated = cv2.dilate(score, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
         is_max = (score >= dilated) & (score > threshold)
@@ -72,18 +97,19 @@ def select_keypoints(score: np.ndarray, image_shape, options: DetectorOptions, *
             raise ConfigError(f"mask: expected shape {(H, W)} (the image's), got {mask.shape}")
         inside = keep.copy()
         keep[inside] = mask[v[inside].astype(int), u[inside].astype(int)]
-    u, v, s = u[keep], v[keep], score[rows[keep], cols[keep]]
-    if u.size == 0:
-        return np.zeros((0, 2))
-    order = _grid_spread_order(u, v, s, H, W, n_wanted)
-    return np.stack([u[order], v[order]], axis=1)
+    return u[keep], v[keep], score[rows[keep], cols[keep]]
 
 
-def _grid_spread_order(u, v, s, H, W, n_wanted):
-    """Indices of the chosen points: rank within grid cell first, score second."""
+def _cell_ids(H, W, n_wanted):
+    """Function (u, v) px -> grid cell index, cells of about sqrt(H*W/N) px (at least 4)."""
     cell = max(4.0, np.sqrt(H * W / max(n_wanted, 1)))
     n_cols = int(np.ceil(W / cell))
-    cell_id = (v // cell).astype(np.int64) * n_cols + (u // cell).astype(np.int64)
+    return lambda u, v: (v // cell).astype(np.int64) * n_cols + (u // cell).astype(np.int64)
+
+
+def _grid_spread_order(cell_id, s, is_fill, n_wanted):
+    """Indices of the chosen points: rank within grid cell first, primary before fill second,
+    score third."""
     by_cell = np.lexsort((-s, cell_id))  # within each cell, best score first
     sorted_cells = cell_id[by_cell]
     first = np.r_[0, np.flatnonzero(np.diff(sorted_cells)) + 1]
@@ -91,5 +117,5 @@ def _grid_spread_order(u, v, s, H, W, n_wanted):
     rank_sorted = np.arange(sorted_cells.size) - np.repeat(first, counts)
     rank = np.empty_like(rank_sorted)
     rank[by_cell] = rank_sorted
-    order = np.lexsort((-s, rank))
+    order = np.lexsort((-s, is_fill, rank))
     return order[:n_wanted]

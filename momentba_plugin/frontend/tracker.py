@@ -62,9 +62,12 @@ class TrackerOptions:
     threads: torch threads during each detect/prepare/track call (set on entry, restored on exit;
     1: with other jobs on the two cores, 2 OpenMP threads made a track step 8-12x slower, see
     benchmarks/bench_frontend.py). cache_size: prepared images kept. nms_radius, border, rel_threshold,
-    min_texture: detector NMS radius (score-map cells), border margin (px), minimum score as a
+    min_texture: detector NMS radius (image px), border margin (px), minimum score as a
     fraction of the image's best, and the Shi-Tomasi level below which no keypoint is placed (a
-    blank image gives none).
+    blank image gives none). fill_texture: in grid cells where that leaves no keypoint, Shi-Tomasi
+    maxima above this lower level fill in (ORB-SLAM's per-cell lower FAST threshold; None: off).
+    On the TartanAir hospital clip, points with Shi-Tomasi 1e-5..3e-5 tracked as often as those
+    above 1e-4, points below 1e-5 almost never.
     """
 
     search_radius: int = 20
@@ -86,6 +89,7 @@ class TrackerOptions:
     border: int = 8
     rel_threshold: float = 0.002  # 0.01 keeps ~40% fewer tracks on the TartanAir hospital clip
     min_texture: float = 1e-4
+    fill_texture: float | None = 3e-5  # 1e-5: 180/189 frames of the TartanAir clip, 3e-5: 189/189
 
     def __post_init__(self):
         for name in ("search_radius", "coarse_radius", "levels", "fb_radius", "patch_radius", "threads", "cache_size"):
@@ -94,6 +98,12 @@ class TrackerOptions:
                 continue
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ConfigError(f"SimilarityTracker option {name}: expected an integer >= 1, got {value!r}")
+        for name in ("rel_threshold", "min_texture", "fill_texture"):
+            value = getattr(self, name)
+            if name == "fill_texture" and value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not value >= 0:
+                raise ConfigError(f"SimilarityTracker option {name}: expected a number >= 0, got {value!r}")
 
 
 @dataclass
@@ -169,7 +179,9 @@ class SimilarityTracker:
         score, stride = self.backend.detection_score(prep.features, texture)
         textured = texture[::stride, ::stride][: score.shape[0], : score.shape[1]] > self.options.min_texture
         score = np.where(textured, score, 0.0).astype(np.float32)
-        return select_keypoints(score, prep.grey.shape, self.detector_options, mask=mask, stride=stride)
+        floor = self.options.fill_texture
+        fill = None if floor is None else np.where(texture > floor, texture, 0.0).astype(np.float32)
+        return select_keypoints(score, prep.grey.shape, self.detector_options, mask=mask, stride=stride, fill=fill)
 
     # --- tracking -------------------------------------------------------------------------------
     def track(self, ref_image, cur_image, ref_kps, predicted=None) -> TrackResult:
