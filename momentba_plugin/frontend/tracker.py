@@ -66,8 +66,9 @@ class TrackerOptions:
     fraction of the image's best, and the Shi-Tomasi level below which no keypoint is placed (a
     blank image gives none). fill_texture: in grid cells where that leaves no keypoint, Shi-Tomasi
     maxima above this lower level fill in (ORB-SLAM's per-cell lower FAST threshold; None: off).
-    On the TartanAir hospital clip, points with Shi-Tomasi 1e-5..3e-5 tracked as often as those
-    above 1e-4, points below 1e-5 almost never.
+    On the TartanAir hospital clip (frame 0 -> 2, learned), points with Shi-Tomasi 1e-5..1e-4
+    stayed valid about as often as those above 1e-4 (16-33% vs 21%), points below 1e-5 almost
+    never (2%).
     """
 
     search_radius: int = 20
