@@ -1,4 +1,5 @@
 """The learned tracker with the shipped weights: offline loading, known shifts and a homography."""
+import math
 from importlib import resources
 
 import cv2
@@ -106,7 +107,7 @@ def test_learned_fills_low_texture_cells_up_to_num_features(tracker):
     cells = np.unique((kps[:, 1] // (h / 4)).astype(int) * 4 + (kps[:, 0] // (w / 4)).astype(int))
     assert len(cells) == 16
     # with the fill switched off only the min_texture-gated score head remains (few points)
-    gated_only = SimilarityTracker("learned", num_features=n, fill_texture=None).detect(img)
+    gated_only = SimilarityTracker("learned", num_features=n, fill_texture=math.inf).detect(img)
     assert len(gated_only) < 0.5 * n
     # a blank image still gives none, fill or not
     assert tracker.detect(np.full((120, 160), 0.5, np.float32)).shape == (0, 2)

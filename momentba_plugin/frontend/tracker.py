@@ -22,6 +22,7 @@ modify an array in place after passing it (or pass a fresh `prepare` handle).
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import OrderedDict
 from contextlib import contextmanager
@@ -39,6 +40,10 @@ from momentba_plugin.frontend.result import TrackResult
 log = logging.getLogger(__name__)
 
 KINDS = ("learned", "ncc")
+#: Shi-Tomasi floor of the detector's fill-in per kind (TrackerOptions.fill_texture). learned on the
+#: TartanAir hospital clip: none 175/189 frames tracked, 1e-5 180/189, 3e-5 189/189. ncc: off, as
+#: its fill-in (3e-5) lost the tiny synthetic clip of tests/test_eval_cli.py (TartanAir: 184 -> 187/189).
+DEFAULT_FILL_TEXTURE = {"learned": 3e-5, "ncc": math.inf}
 
 
 @dataclass(frozen=True)
@@ -65,7 +70,8 @@ class TrackerOptions:
     min_texture: detector NMS radius (image px), border margin (px), minimum score as a
     fraction of the image's best, and the Shi-Tomasi level below which no keypoint is placed (a
     blank image gives none). fill_texture: in grid cells where that leaves no keypoint, Shi-Tomasi
-    maxima above this lower level fill in (ORB-SLAM's per-cell lower FAST threshold; None: off).
+    maxima above this lower level fill in (ORB-SLAM's per-cell lower FAST threshold; None: the
+    kind's default, learned 3e-5, ncc off; math.inf: off).
     On the TartanAir hospital clip (frame 0 -> 2, learned), points with Shi-Tomasi 1e-5..1e-4
     stayed valid about as often as those above 1e-4 (16-33% vs 21%), points below 1e-5 almost
     never (2%).
@@ -90,7 +96,7 @@ class TrackerOptions:
     border: int = 8
     rel_threshold: float = 0.002  # 0.01 keeps ~40% fewer tracks on the TartanAir hospital clip
     min_texture: float = 1e-4
-    fill_texture: float | None = 3e-5  # 1e-5: 180/189 frames of the TartanAir clip, 3e-5: 189/189
+    fill_texture: float | None = None  # None: DEFAULT_FILL_TEXTURE[kind]
 
     def __post_init__(self):
         for name in ("search_radius", "coarse_radius", "levels", "fb_radius", "patch_radius", "threads", "cache_size"):
@@ -137,6 +143,7 @@ class SimilarityTracker:
             self.backend = LearnedSimilarity(opt.weights)
         self.tau = float(self.backend.default_tau if opt.tau is None else opt.tau)
         self.min_score = float(self.backend.default_min_score if opt.min_score is None else opt.min_score)
+        self.fill_texture = float(DEFAULT_FILL_TEXTURE[kind] if opt.fill_texture is None else opt.fill_texture)
         self.covariance = make_covariance(covariance, tau=self.tau, sigma_w=opt.sigma_w,
                                           eig_min=opt.eig_min, eig_max=opt.eig_max)
         self.detector_options = DetectorOptions(num_features=num_features, nms_radius=opt.nms_radius,
@@ -180,8 +187,8 @@ class SimilarityTracker:
         score, stride = self.backend.detection_score(prep.features, texture)
         textured = texture[::stride, ::stride][: score.shape[0], : score.shape[1]] > self.options.min_texture
         score = np.where(textured, score, 0.0).astype(np.float32)
-        floor = self.options.fill_texture
-        fill = None if floor is None else np.where(texture > floor, texture, 0.0).astype(np.float32)
+        floor = self.fill_texture
+        fill = None if np.isinf(floor) else np.where(texture > floor, texture, 0.0).astype(np.float32)
         return select_keypoints(score, prep.grey.shape, self.detector_options, mask=mask, stride=stride, fill=fill)
 
     # --- tracking -------------------------------------------------------------------------------
