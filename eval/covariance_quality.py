@@ -30,7 +30,8 @@ from scipy.stats import spearmanr
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from momentba_plugin.commands.calibrate import CHI2_2_95, fit_tau, match_errors, nees  # noqa: E402
+from momentba_plugin.commands.calibrate import fit_tau, match_errors  # noqa: E402
+from momentba_plugin.covariance.nees import CHI2_2_95, nees  # noqa: E402
 from momentba_plugin.commands.covstats import Matches, collect_matches, detect_keypoints, match_pair  # noqa: E402
 from momentba_plugin.covariance import locate_peaks, make_covariance  # noqa: E402
 from momentba_plugin.frontend.image import to_grey_float32  # noqa: E402

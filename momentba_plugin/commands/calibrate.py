@@ -16,9 +16,10 @@ from __future__ import annotations
 import logging
 import math
 
+from momentba_plugin.covariance.nees import nees, nees_summary
+
 log = logging.getLogger(__name__)
 
-CHI2_2_95 = 5.991  # 95% quantile of chi^2 with 2 dof
 TAU_GRID = (1e-3, 3.0)
 
 
@@ -49,21 +50,6 @@ def match_errors(matches, model, peaks=None):
     e = uv - matches.uv_true
     keep = (res.flags.numpy() & int(CovFlag.NAN | CovFlag.EMPTY)) == 0
     return e[keep], res.Sigma.double().numpy()[keep], keep
-
-
-def nees(e, Sigma):
-    """e^T Sigma^-1 e per match (closed-form 2x2 inverse), float64."""
-    a, b, c = Sigma[:, 0, 0], Sigma[:, 0, 1], Sigma[:, 1, 1]
-    det = a * c - b * b
-    return (c * e[:, 0] ** 2 - 2 * b * e[:, 0] * e[:, 1] + a * e[:, 1] ** 2) / det
-
-
-def nees_summary(e, Sigma) -> dict:
-    import numpy as np
-
-    q = nees(e, Sigma)
-    return {"nees_mean": float(q.mean()), "nees_median": float(np.median(q)),
-            "fraction_in_95": float((q <= CHI2_2_95).mean()), "n": int(len(q))}
 
 
 def fit_tau(matches, make_model, target: float = 2.0, grid_points: int = 16, iterations: int = 14, bounds=TAU_GRID):

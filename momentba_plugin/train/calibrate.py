@@ -15,6 +15,7 @@ import torch
 from tqdm import tqdm
 
 from momentba_plugin.covariance import make_covariance
+from momentba_plugin.covariance.nees import nees
 from momentba_plugin.frontend.correlation import correlate, make_windows, sample_descriptors
 from momentba_plugin.frontend.network import STRIDE, channels_last_unit
 from momentba_plugin.train.pairs import homography_pair
@@ -44,12 +45,11 @@ def held_out_tracks(net, *, seed: int, pairs: int, radius: int = 20, points: int
             np.concatenate(truth_all))
 
 
-def nees(model, resp, valid, truth):
+def model_nees(model, resp, valid, truth):
     """(NEES (N,), error px (N,)) of the covariance model's (mu, Sigma) against the true map position."""
     out = model.from_response(resp, valid)
     e = truth - out.mu.double().numpy()
-    S = out.Sigma.double().numpy()
-    return np.einsum("ni,nij,nj->n", e, np.linalg.inv(S), e), np.linalg.norm(e, axis=1)
+    return nees(e, out.Sigma.double().numpy()), np.linalg.norm(e, axis=1)
 
 
 def calibrate_tau(net, *, seed: int, pairs: int = 48, grid=np.geomspace(0.002, 0.5, 49), progress=False):
@@ -58,7 +58,7 @@ def calibrate_tau(net, *, seed: int, pairs: int = 48, grid=np.geomspace(0.002, 0
     means = []
     err = None
     for tau in grid:
-        n, err = nees(make_covariance("anisotropic", tau=float(tau)), resp, valid, truth)
+        n, err = model_nees(make_covariance("anisotropic", tau=float(tau)), resp, valid, truth)
         means.append(float(np.mean(n[err <= INLIER_PX])) if (err <= INLIER_PX).any() else np.inf)
     best = int(np.argmin(np.abs(np.log(np.asarray(means) / 2.0))))
     tau = float(grid[best])
