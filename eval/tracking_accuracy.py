@@ -13,6 +13,12 @@ Columns: tracks = valid tracks per pair; valid = valid / attempted (keypoints wi
 match); <=1/3/5 px = fraction of valid tracks within that error; median = median error of valid
 tracks (px); NEES = mean e^T Sigma^-1 e of valid tracks with error <= 3 px (2 if calibrated) and
 NEES med = median over all valid tracks.
+
+`--analyse` adds, for the learned tracker with its own detector, where its errors come from: the
+fraction within 3 px and the count of valid tracks binned by detector source (score-head keypoint vs
+Shi-Tomasi fill-in), peak score, forward-backward error, covariance trace, coarse-level jump and the
+second-best peak (`frontend.ambiguity`), on the synthetic pairs (to choose gates) and on TartanAir
+(held out).
 """
 from __future__ import annotations
 
@@ -26,6 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from momentba_plugin.frontend import make_frontend
+from momentba_plugin.frontend.ambiguity import second_peak
 from momentba_plugin.geometry.correspondence import true_correspondences
 
 TRACKERS = ("learned", "ncc", "lk", "orb")
@@ -72,6 +79,52 @@ def evaluate(pairs, trackers, truth_fn, common_detector=None, progress=True, lab
         rows.append(summarise(name, stats, len(pairs)))
         timing[name] = t / max(len(pairs), 1)
     return "\n".join([HEADER] + rows), timing
+
+
+def error_sources(tracker, pairs, truth_fn, progress=False):
+    """Per valid track of `tracker` (learned or ncc, own detector): error (px) and the features it is
+    binned by. Returns a dict of (M,) arrays."""
+    import torch
+
+    from momentba_plugin.frontend import SimilarityTracker
+
+    primary_only = SimilarityTracker(tracker.kind, 100_000, weights=tracker.options.weights, fill_texture=np.inf)
+    cols = {k: [] for k in ("err", "fill", "score", "fb", "trace", "jump", "margin")}
+    for a, b, ctx in tqdm(pairs, desc="error sources", disable=not progress, leave=False):
+        kps = tracker.detect(a)
+        primary = {tuple(p) for p in primary_only.detect(a).tolist()}
+        truth, visible = truth_fn(kps, ctx)
+        res = tracker.track(a, b, kps)
+        ok = res.valid & visible
+        resp = torch.from_numpy(res.response[ok])
+        second = second_peak(resp, resp != 0).numpy()
+        cols["err"].append(np.linalg.norm(res.kps[ok] - np.nan_to_num(truth[ok]), axis=1))
+        cols["fill"].append(np.array([tuple(p) not in primary for p in kps[ok].tolist()], bool))
+        cols["score"].append(res.score[ok])
+        cols["fb"].append(res.fb_error[ok])
+        cols["trace"].append(np.trace(res.cov[ok], axis1=1, axis2=2))
+        cols["jump"].append(np.linalg.norm(res.origin[ok] - kps[ok], axis=1))
+        cols["margin"].append(res.score[ok] - second)
+    return {k: np.concatenate(v) for k, v in cols.items()}
+
+
+def error_source_table(feats) -> str:
+    """Markdown: per feature, quintile bins (or the two detector sources) with count and <=3 px."""
+    err = feats["err"]
+    lines = ["| feature | bin | tracks | <=3 px | median px |", "| --- | --- | --- | --- | --- |"]
+    for name in ("fill", "score", "fb", "trace", "jump", "margin"):
+        x = feats[name]
+        if name == "fill":
+            bins = [("score head", ~x), ("fill-in", x)]
+        else:
+            edges = np.unique(np.quantile(x[np.isfinite(x)], np.linspace(0, 1, 6))) if np.isfinite(x).any() else []
+            bins = [(f"{lo:.3g}..{hi:.3g}", (x >= lo) & (x <= hi)) for lo, hi in zip(edges[:-1], edges[1:])]
+            if (~np.isfinite(x)).any():
+                bins.append(("inf", ~np.isfinite(x)))
+        for label, m in bins:
+            if m.any():
+                lines.append(f"| {name} | {label} | {int(m.sum())} | {np.mean(err[m] <= 3):.2f} | {np.median(err[m]):.2f} |")
+    return "\n".join(lines)
 
 
 def tartanair_pairs(root, n_pairs):
@@ -130,6 +183,7 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=3, help="frames rendered per synthetic scene")
     p.add_argument("--weights", default=None, help="learned weights folder (default: the shipped ones)")
     p.add_argument("--out", default=None, help="also write the tables to this Markdown file")
+    p.add_argument("--analyse", action="store_true", help="also bin the learned tracker's errors by their likely sources")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     data = Path(args.data)
@@ -145,9 +199,19 @@ def main(argv=None) -> int:
                     "track time per pair (s): " + ", ".join(f"{k} {v:.3f}" for k, v in timing.items()), ""])
         print("\n".join(out[-5:]), flush=True)
 
+    def analyse(title, pairs, truth_fn):
+        if args.analyse and "learned" in trackers:
+            table = error_source_table(error_sources(trackers["learned"], pairs, truth_fn, progress))
+            out.extend([f"## Where the learned errors come from: {title} ({len(pairs)} pairs)", "", table, ""])
+            print("\n".join(out[-4:]), flush=True)
+
+    scenes = [s for s in args.scenes.split(",") if s]
+    synthetic = synthetic_pairs(scenes, args.frames) if scenes else []
+    analyse("synthetic (used to choose gates)", synthetic, depth_truth)
     ta = data / "tartanair_hospital_P000"
     if ta.exists():
         pairs = tartanair_pairs(ta, args.pairs)
+        analyse("TartanAir hospital (held out)", pairs, depth_truth)
         section("TartanAir hospital P000, consecutive frames, own detectors", pairs, depth_truth)
         common = {k: v for k, v in trackers.items() if k != "orb"}
         if common:
@@ -161,9 +225,8 @@ def main(argv=None) -> int:
     hp = data / "hpatches_v_graffiti"
     if hp.exists():
         section("HPatches v_graffiti, image 1 -> k (k = 2..6)", hpatches_pairs(hp), homography_truth)
-    scenes = [s for s in args.scenes.split(",") if s]
     if scenes:
-        section(f"Synthetic ({', '.join(scenes)}), consecutive frames", synthetic_pairs(scenes, args.frames), depth_truth)
+        section(f"Synthetic ({', '.join(scenes)}), consecutive frames", synthetic, depth_truth)
     if args.out:
         Path(args.out).write_text("\n".join(out) + "\n")
     return 0

@@ -1,15 +1,22 @@
 """Self-supervised training of the learned tracker's network (`momentba train descriptors`).
 
-Each step draws a batch of pairs with exact correspondences (homographic + photometric warps of
-procedural images and of synthetic renders, and render pairs with depth + poses when
-`render_fraction` > 0), computes, for every reference point, the response over a (2R+1)^2 window
-around a perturbed prediction exactly as the tracker does (`frontend.correlation`), and minimises
+Each step draws a batch of pairs with exact correspondences: with probability `pair_fraction` a true
+render pair (frames k and k+d of a momentba_plugin.synth sequence, matched through depth + poses,
+occlusions removed; `pairs.render_pair`), otherwise two homographic + photometric warps of a
+procedural image or (probability `render_fraction`) of a synthetic render. For every reference point
+it computes the response C over a (2R+1)^2 window around a perturbed prediction exactly as the
+tracker does (`frontend.correlation`), and minimises
 
     L = CE(softmax(C / tau_train), bilinear one-hot at the true position)   (descriptors)
       + score_weight * BCE(score, [argmax within 1.5 px of the truth])      (score head = reliability)
+      + nll_weight * mean(e^T Sigma^-1 e + log det Sigma)                   (calibrated moments)
 
-tau_train is learned (log-parameterised). Data for step k come from an RNG seeded with (seed, k), so a
-resumed run draws the same batches as an uninterrupted one.
+where Sigma is the moment covariance of softmax(C / tau_train) about the sub-pixel peak mu
+(`covariance.moment_covariance`, eigenvalues clamped to the tracker's [0.25, 100] px^2), e the true
+position minus mu, over the tracks whose peak is within 3 px of the truth (gross errors are the
+robust kernel's business, as in the tau calibration). tau_train is learned (log-parameterised).
+Data for step k come from an RNG seeded with (seed, k), so a resumed run draws the same batches as
+an uninterrupted one.
 """
 from __future__ import annotations
 
@@ -24,10 +31,11 @@ import torch.nn.functional as F
 import yaml
 from tqdm import tqdm
 
+from momentba_plugin.covariance import moment_covariance, subpixel_peak
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.correlation import bilinear_sample, correlate, make_windows, sample_descriptors
 from momentba_plugin.frontend.network import STRIDE, DescriptorNet, NetworkConfig
-from momentba_plugin.train.pairs import homography_pair
+from momentba_plugin.train.pairs import View, homography_pair, render_pair
 from momentba_plugin.train.procedural import procedural_image
 
 log = logging.getLogger(__name__)
@@ -42,7 +50,12 @@ LOG = "training_log.txt"
 class TrainConfig:
     """steps: optimiser steps; batch: pairs per step; points: reference points per pair;
     crop: (height, width) of training images; radius: window half-size (px); max_offset: prediction
-    error simulated around the truth (px); render_fraction: share of pairs from synthetic renders."""
+    error simulated around the truth (px); pair_fraction: share of true render pairs (depth + poses);
+    max_gap: largest frame gap d of a render pair; render_frames: frames rendered per sequence (each
+    scene with its own motion and with 'aggressive' motion, seed `seed`); render_fraction: share of
+    the homography pairs warped from a synthetic render rather than a procedural image; nll_weight:
+    weight of the moment NLL term; eig_min / eig_max / sigma_w: the covariance settings of that term
+    (px^2, px; the tracker's defaults)."""
 
     steps: int = 3000
     seed: int = 0
@@ -54,6 +67,13 @@ class TrainConfig:
     lr: float = 2e-3
     tau_init: float = 0.05
     score_weight: float = 0.2
+    nll_weight: float = 0.1
+    eig_min: float = 0.25
+    eig_max: float = 100.0
+    sigma_w: float = 15.0
+    pair_fraction: float = 0.5
+    max_gap: int = 3
+    render_frames: int = 6
     render_fraction: float = 0.5
     checkpoint_every: int = 250
     log_every: int = 50
@@ -81,49 +101,84 @@ class Trainee(torch.nn.Module):
 
 
 def pair_source(cfg: TrainConfig, out_dir=None, progress=False):
-    """Function rng -> source image for homography pairs (procedural, or a crop of a synthetic render)."""
-    renders = render_pool(cfg, out_dir, progress) if cfg.render_fraction > 0 else []
+    """Function rng -> Pair: a render pair (share `pair_fraction`) or a homography pair of a
+    procedural image or (share `render_fraction`) of a crop of a synthetic render."""
+    needs_renders = cfg.pair_fraction > 0 or cfg.render_fraction > 0
+    pool = render_pool(cfg, out_dir, progress) if needs_renders else None
     h, w = cfg.crop
 
-    def draw(rng):
-        if renders and rng.uniform() < cfg.render_fraction:
-            img = renders[int(rng.integers(len(renders)))]
+    def homography_source(rng):
+        if pool is not None and rng.uniform() < cfg.render_fraction:
+            seq = pool.sequences[int(rng.integers(len(pool.sequences)))]
+            img = seq[int(rng.integers(len(seq)))].image
             y0 = int(rng.integers(0, img.shape[0] - h - 64 + 1))
             x0 = int(rng.integers(0, img.shape[1] - w - 64 + 1))
             return img[y0:y0 + h + 64, x0:x0 + w + 64]
         return procedural_image(rng, h + 64, w + 64)
 
+    def draw(rng):
+        if pool is not None and rng.uniform() < cfg.pair_fraction:
+            seq = pool.sequences[int(rng.integers(len(pool.sequences)))]
+            gap = int(rng.integers(1, min(cfg.max_gap, len(seq) - 1) + 1))
+            k = int(rng.integers(0, len(seq) - gap))
+            a, b = (seq[k], seq[k + gap]) if rng.uniform() < 0.5 else (seq[k + gap], seq[k])
+            return render_pair(rng, a, b, pool.camera, cfg.crop, cfg.points)
+        return homography_pair(rng, homography_source(rng), cfg.crop, cfg.points)
+
     return draw
 
 
-def render_pool(cfg: TrainConfig, out_dir=None, progress=False) -> list:
-    """Grey float32 renders of every synthetic scene (frames 0 and 4 of seed `cfg.seed`), rendered
-    once by `momentba_plugin.synth` and kept in out_dir/render_pool.npz so a resumed run reuses them."""
+@dataclass
+class RenderPool:
+    """Rendered training sequences: camera (PinholeCamera) and sequences[s][k] = View of frame k."""
+
+    camera: object
+    sequences: list
+
+
+def render_pool(cfg: TrainConfig, out_dir=None, progress=False) -> RenderPool:
+    """Every synthetic scene rendered with its default motion and with 'aggressive' motion (seed
+    `cfg.seed`, `cfg.render_frames` frames each) by `momentba_plugin.synth`, kept in
+    out_dir/render_pool.npz (uint8 images, float32 depth) so a resumed run reuses it. Images grey
+    float32 in [0, 1] in the returned views."""
+    from momentba_plugin.frontend.image import to_grey_float32
+    from momentba_plugin.geometry.camera import PinholeCamera
+
     cache = Path(out_dir) / "render_pool.npz" if out_dir is not None else None
     if cache is not None and cache.exists():
         with np.load(cache) as data:
-            return [data[k] for k in sorted(data.files)]
-    try:
-        from momentba_plugin import synth
-        names = list(synth.scene_names())
-    except (ImportError, AttributeError) as exc:
-        raise ConfigError(f"render_fraction={cfg.render_fraction} needs momentba_plugin.synth "
-                          f"(render_sequence/scene_names): {exc}") from exc
-    from momentba_plugin.frontend.image import to_grey_float32
+            images, depth, T_wc, cam = data["images"], data["depth"], data["T_wc"], data["camera"]
+    else:
+        try:
+            from momentba_plugin import synth
+            names = list(synth.scene_names())
+        except (ImportError, AttributeError) as exc:
+            raise ConfigError(f"pair_fraction={cfg.pair_fraction} / render_fraction={cfg.render_fraction} need "
+                              f"momentba_plugin.synth (render_sequence/scene_names): {exc}") from exc
+        jobs = [(name, motion) for name in names for motion in (None, "aggressive")]
+        images, depth, T_wc = [], [], []
+        for name, motion in tqdm(jobs, desc="render training sequences", disable=not progress):
+            seq = synth.render_sequence(name, cfg.render_frames, seed=cfg.seed, motion=motion)
+            frames = [seq.render(i) for i in range(cfg.render_frames)]
+            images.append(np.stack([f.image for f in frames]))  # uint8 grey, converted below
+            depth.append(np.stack([f.depth for f in frames]).astype(np.float32))
+            T_wc.append(seq.T_wc)
+            c = seq.camera
+        images, depth, T_wc = np.stack(images), np.stack(depth), np.stack(T_wc)
+        cam = np.array([c.fx, c.fy, c.cx, c.cy, c.width, c.height], np.float64)
+        if cache is not None:
+            np.savez_compressed(cache, images=images, depth=depth, T_wc=T_wc, camera=cam)
+    images = to_grey_float32(images.reshape(-1, images.shape[-1]), "synthetic renders").reshape(images.shape)
+    camera = PinholeCamera(*cam[:4], int(cam[4]), int(cam[5]))
+    sequences = [[View(images[s, k], depth[s, k], T_wc[s, k]) for k in range(images.shape[1])]
+                 for s in range(images.shape[0])]
+    return RenderPool(camera, sequences)
 
-    jobs = [(name, i) for name in names for i in (0, 4)]
-    pool = []
-    for name, i in tqdm(jobs, desc="render training sources", disable=not progress):
-        seq = synth.render_sequence(name, 5, seed=cfg.seed)
-        pool.append(to_grey_float32(seq.render(i).image, f"synthetic render {name}:{i}"))
-    if cache is not None:
-        np.savez_compressed(cache, **{f"{k:03d}": img for k, img in enumerate(pool)})
-    return pool
 
-
-def make_batch(cfg: TrainConfig, step: int, draw_source):
+def make_batch(cfg: TrainConfig, step: int, draw_pair):
+    """(pairs, prediction offsets (batch * points, 2) px) of step `step`, from the RNG (seed, step)."""
     rng = np.random.default_rng([cfg.seed, step])
-    pairs = [homography_pair(rng, draw_source(rng), cfg.crop, cfg.points) for _ in range(cfg.batch)]
+    pairs = [draw_pair(rng) for _ in range(cfg.batch)]
     offsets = rng.uniform(-cfg.max_offset, cfg.max_offset, (cfg.batch * cfg.points, 2))
     return pairs, offsets
 
@@ -158,10 +213,28 @@ def batch_loss(model: Trainee, cfg: TrainConfig, pairs, offsets):
     reliable = torch.from_numpy((err <= 1.5).astype(np.float32))
     score_at = bilinear_sample(score_flat, pa, STRIDE, (mh, mw), base_a)[:, 0]
     bce = F.binary_cross_entropy_with_logits(score_at, reliable)
-    loss = ce + cfg.score_weight * bce
-    stats = {"loss": loss.item(), "ce": ce.item(), "bce": bce.item(), "tau": tau.item(),
+    nll = moment_nll(resp / tau, torch.from_numpy(win.valid), pb - win.origin + cfg.radius, err <= 3.0, cfg) \
+        if cfg.nll_weight > 0 else resp.new_zeros(())
+    loss = ce + cfg.score_weight * bce + cfg.nll_weight * nll
+    stats = {"loss": loss.item(), "ce": ce.item(), "bce": bce.item(), "nll": nll.item(), "tau": tau.item(),
              "acc1": float((err <= 1.0).mean()), "acc3": float((err <= 3.0).mean())}
     return loss, stats
+
+
+def moment_nll(logits, valid, truth, inlier, cfg: TrainConfig) -> torch.Tensor:
+    """Mean Gaussian NLL e^T Sigma^-1 e + log det Sigma (constant dropped) of the true positions
+    `truth` (N, 2) map cells under (mu, Sigma) of the maps `logits` = C / tau (N, S, S), over the
+    `inlier` (N,) bool tracks; differentiable in the logits (hence in the network and tau)."""
+    inlier = torch.from_numpy(np.asarray(inlier, bool))
+    if not bool(inlier.any()):
+        return logits.new_zeros(())
+    z, ok = logits[inlier], valid[inlier]
+    mu, _, _ = subpixel_peak(z, ok)
+    Sigma = moment_covariance(z, mu, tau=1.0, sigma_w=cfg.sigma_w, eig_min=cfg.eig_min, eig_max=cfg.eig_max,
+                              valid=ok)
+    e = torch.from_numpy(truth[inlier.numpy()]).to(z.dtype) - mu
+    maha = (e[:, None, :] @ torch.linalg.solve(Sigma, e[:, :, None]))[:, 0, 0]
+    return (maha + torch.logdet(Sigma)).mean()
 
 
 def _bilinear_target(t, size):
@@ -206,7 +279,7 @@ def train(cfg: TrainConfig, out_dir, *, resume=False, progress=True) -> Trainee:
     log_file = open(out / LOG, "a" if start else "w")
     if not start:
         log_file.write(f"# momentba train descriptors; config: {asdict(cfg)}\n"
-                       "# step loss ce bce tau acc1 acc3 elapsed_s\n")
+                       "# step loss ce bce nll tau acc1 acc3 elapsed_s\n")
         log_file.flush()
     draw = pair_source(cfg, out, progress)
     t0 = time.perf_counter() - elapsed
@@ -225,7 +298,7 @@ def train(cfg: TrainConfig, out_dir, *, resume=False, progress=True) -> Trainee:
         if done % cfg.log_every == 0 or done == cfg.steps:
             mean = {k: np.mean([s[k] for s in window]) for k in window[0]}
             window = []
-            line = " ".join(f"{mean[k]:.4f}" for k in ("loss", "ce", "bce", "tau", "acc1", "acc3"))
+            line = " ".join(f"{mean[k]:.4f}" for k in ("loss", "ce", "bce", "nll", "tau", "acc1", "acc3"))
             log_file.write(f"{done} {line} {time.perf_counter() - t0:.0f}\n")
             log_file.flush()
             bar.set_postfix(ce=f"{mean['ce']:.3f}", acc1=f"{mean['acc1']:.2f}")

@@ -1,8 +1,10 @@
 """Training pairs with exact correspondences.
 
 `homography_pair`: two random homographic + photometric warps of one source image (procedural or a
-synthetic render): image A, image B, and the map p_A -> p_B (exact). `render_pair` uses the synthetic
-renderer's depth and poses (momentba_plugin.synth + geometry.correspondence) for real 3-D parallax.
+synthetic render): image A, image B, and the map p_A -> p_B (exact). `render_pair`: crops of two
+frames of one synthetic sequence, matched through the renderer's depth and poses
+(geometry.correspondence.true_correspondences, occluded points removed): real 3-D parallax,
+occlusions and the renderer's own noise and exposure changes.
 All images float32 (H, W) in [0, 1]; points (u, v) pixels.
 """
 from __future__ import annotations
@@ -12,6 +14,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from momentba_plugin.geometry.correspondence import true_correspondences
+
 
 @dataclass
 class Pair:
@@ -20,7 +24,16 @@ class Pair:
     image_a: np.ndarray
     image_b: np.ndarray
     points_a: np.ndarray
-    points_b: np.ndarray
+    points_b: np.ndarray  #: NaN rows: no visible match (render pairs only; training drops them)
+
+
+@dataclass
+class View:
+    """One rendered frame: grey float32 (H, W) in [0, 1], depth (H, W) metres (camera z), T_wc 4x4."""
+
+    image: np.ndarray
+    depth: np.ndarray
+    T_wc: np.ndarray
 
 
 def random_homography(rng, height, width, max_angle_deg=20.0, scale_range=(0.7, 1.4),
@@ -83,3 +96,30 @@ def sample_points(rng, image, n_points, border):
     rv = rng.uniform(border, h - 1 - border, n_points - n_corner)
     jitter = rng.uniform(-0.5, 0.5, (n_corner, 2))
     return np.r_[np.c_[cu, cv] + jitter, np.c_[ru, rv]]
+
+
+def render_pair(rng, view_a: View, view_b: View, camera, out_shape, n_points, *, border=4) -> Pair:
+    """Crops of two rendered views with their exact correspondences (depth + poses, occlusion removed).
+
+    A random crop of `out_shape` (h, w) is cut from view A; n_points are sampled in it as in
+    `homography_pair` (from 2 n_points candidates, visible ones first). The crop of view B is the same
+    window moved by the median true image motion of those points (so most matches stay inside).
+    points_b holds NaN where a point has no visible match (occluded, outside B or its crop, no depth).
+    Photometric jitter as in `homography_pair` is added on top of the renderer's noise.
+    """
+    h, w = out_shape
+    H, W = view_a.image.shape
+    x0, y0 = int(rng.integers(0, W - w + 1)), int(rng.integers(0, H - h + 1))
+    crop_a = view_a.image[y0:y0 + h, x0:x0 + w]
+    cand = sample_points(rng, crop_a, 2 * n_points, border)
+    uv_b, visible = true_correspondences(cand + [x0, y0], view_a.depth, view_a.T_wc, view_b.T_wc, camera,
+                                         view_b.depth)
+    perm = rng.permutation(len(cand))  # visible first, corner and random points mixed
+    order = perm[np.argsort(~visible[perm], kind="stable")][:n_points]
+    pts_a, uv_b, visible = cand[order], uv_b[order], visible[order]
+    shift = np.rint(np.median(uv_b[visible] - pts_a[visible] - [x0, y0], axis=0)) if visible.any() else np.zeros(2)
+    xb = int(np.clip(x0 + shift[0], 0, W - w))
+    yb = int(np.clip(y0 + shift[1], 0, H - h))
+    pts_b = np.where(visible[:, None], uv_b - [xb, yb], np.nan)
+    crop_b = view_b.image[yb:yb + h, xb:xb + w]
+    return Pair(photometric(rng, crop_a), photometric(rng, crop_b), pts_a, pts_b)
