@@ -146,6 +146,18 @@ def test_ncc_tracks_known_shifts_small_and_coarse_to_fine(shift):
     assert np.median(err[res.valid]) < 0.2
 
 
+def test_ncc_with_four_levels_tracks_a_shift_over_50_px_on_both_axes():
+    shift = (64, -52)  # lost by the default 3 levels x radius 12 (README "Front-end")
+    a, b = shifted_pair(shift, h=480, w=640)
+    tracker = SimilarityTracker("ncc", num_features=300, levels=4, coarse_radius=8)
+    kps = tracker.detect(a)
+    kps = kps[inside(kps, shift, h=480, w=640)]
+    res = tracker.track(a, b, kps)
+    err = np.linalg.norm(res.kps - (kps + shift), axis=1)
+    assert res.valid.mean() > 0.9
+    assert np.mean(err[res.valid] <= 0.5) > 0.95
+
+
 def test_prediction_moves_the_search_window():
     shift = (70, 0)  # beyond the coarse-to-fine reach without a prediction is not needed: predict it
     a, b = shifted_pair(shift)

@@ -137,12 +137,14 @@ def ncc_maps(ref: NccImage, cur: NccImage, ref_points, centres, search_radius: i
     valid = torch.from_numpy(ok_y[:, :, None] & ok_x[:, None, :])
 
     # Numerator: each search region (S+2p)^2 correlated with its own template (depthwise conv =
-    # cross-correlation). The region's mean (of every 4th row and column: as good, 2x cheaper) is
-    # subtracted for conditioning only: the template is zero-mean, so an offset does not change the
-    # result, but without it float32 sums of 81 values near the image level lose the digits that the
-    # division by a low-contrast window's norm magnifies (errors 1e-2 instead of 1e-4, see the tests).
+    # cross-correlation). The region's centre pixel is subtracted for conditioning only: the template
+    # is zero-mean, so an offset does not change the result, but without it float32 sums of 81 values
+    # near the image level lose the digits that the division by a low-contrast window's norm
+    # magnifies (errors 1e-2 instead of 1e-4, see the tests). Any value near the local level works;
+    # the centre pixel is one read (the region's mean was a 4x slower pass).
     region = cur.padded_grey.windows(origin - p, S + 2 * p)
-    region -= region[:, ::4, ::4].mean((1, 2), keepdims=True)
+    mid = R + p
+    np.subtract(region, region[:, mid, mid, None, None].copy(), out=region)
     num = F.conv2d(torch.from_numpy(region)[None], tmpl[:, None], groups=n)[0]  # (N, S, S)
     # Denominator: the current image's per-pixel 1 / patch norm (0 where invalid or textureless).
     num *= torch.from_numpy(cur.inv_norm.windows(origin, S))

@@ -33,8 +33,10 @@ import torch
 
 from momentba_plugin.covariance import CovFlag, make_covariance, subpixel_peak
 from momentba_plugin.errors import ConfigError
+from momentba_plugin.frontend.ambiguity import second_peak
 from momentba_plugin.frontend.detector import DetectorOptions, select_keypoints, shi_tomasi_score
 from momentba_plugin.frontend.image import check_points, to_grey_float32
+from momentba_plugin.frontend.memory import keep_freed_memory
 from momentba_plugin.frontend.result import TrackResult
 
 log = logging.getLogger(__name__)
@@ -44,6 +46,8 @@ KINDS = ("learned", "ncc")
 #: TartanAir hospital clip: none 175/189 frames tracked, 1e-5 180/189, 3e-5 189/189. ncc: off, as
 #: its fill-in (3e-5) lost the tiny synthetic clip of tests/test_eval_cli.py (TartanAir: 184 -> 187/189).
 DEFAULT_FILL_TEXTURE = {"learned": 3e-5, "ncc": math.inf}
+#: TrackerOptions.min_peak_ratio per kind (1: off). See that option's docstring for how it was chosen.
+DEFAULT_PEAK_RATIO = {"learned": 2.0, "ncc": 1.0}
 
 
 @dataclass(frozen=True)
@@ -52,7 +56,9 @@ class TrackerOptions:
 
     search_radius: final map half-size, px (20 -> 41x41). coarse_radius: half-size on coarser levels,
     in that level's px. levels: pyramid levels including full resolution (3: searches reach about
-    +-(4+2)*coarse_radius + search_radius = +-92 px). coarse_margin: a coarse level moves the centre
+    +-(4+2)*coarse_radius + search_radius = +-92 px in theory, but a 64 x 52 px shift is lost; levels=4
+    with coarse_radius=8 tracks it, costs 30% less, and is as accurate on TartanAir, but loses a few
+    55 px tracks on 320x240 images, README "Front-end"). coarse_margin: a coarse level moves the centre
     only when its peak beats the response at the current centre by this much (a small motion is not
     thrown onto a repeated pattern far away). fb_radius / fb_threshold: reverse-check window
     half-size (None: search_radius; 8 is as selective, as a wrong forward match moves the reverse
@@ -97,6 +103,11 @@ class TrackerOptions:
     rel_threshold: float = 0.002  # 0.01 keeps ~40% fewer tracks on the TartanAir hospital clip
     min_texture: float = 1e-4
     fill_texture: float | None = None  # None: DEFAULT_FILL_TEXTURE[kind]
+    #: ratio test on the final map: a valid track's peak must be at least this many times as probable
+    #: under softmax(C / tau) as the best other local maximum farther than 2.5 px, i.e. peak - second
+    #: >= tau * ln(ratio) (ORB / SIFT's second-nearest-neighbour test; frontend.ambiguity). None: the
+    #: kind's default (DEFAULT_PEAK_RATIO); 1: off.
+    min_peak_ratio: float | None = None
 
     def __post_init__(self):
         for name in ("search_radius", "coarse_radius", "levels", "fb_radius", "patch_radius", "threads", "cache_size"):
@@ -105,9 +116,9 @@ class TrackerOptions:
                 continue
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ConfigError(f"SimilarityTracker option {name}: expected an integer >= 1, got {value!r}")
-        for name in ("rel_threshold", "min_texture", "fill_texture"):
+        for name in ("rel_threshold", "min_texture", "fill_texture", "min_peak_ratio"):
             value = getattr(self, name)
-            if name == "fill_texture" and value is None:
+            if name in ("fill_texture", "min_peak_ratio") and value is None:
                 continue
             if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not value >= 0:
                 raise ConfigError(f"SimilarityTracker option {name}: expected a number >= 0, got {value!r}")
@@ -198,6 +209,7 @@ class SimilarityTracker:
             return self._track(ref_image, cur_image, ref_kps, predicted)
 
     def _track(self, ref_image, cur_image, ref_kps, predicted):
+        keep_freed_memory()  # once per process: big temporaries stop page-faulting (frontend/memory.py)
         opt = self.options
         clock = [time.perf_counter()]
         timings = self.last_timings = {}
@@ -235,6 +247,9 @@ class SimilarityTracker:
         if opt.fb_threshold > 0:
             ok &= fb_error <= opt.fb_threshold
         ok &= _patch_std(ref.grey, kps, opt.patch_radius) > _MIN_PATCH_STD
+        ratio = DEFAULT_PEAK_RATIO[self.kind] if opt.min_peak_ratio is None else opt.min_peak_ratio
+        if ratio > 1:
+            ok &= (cov.peak - second_peak(resp, valid)).numpy() >= self.tau * math.log(ratio)
         score = np.nan_to_num(score, nan=-1.0, posinf=-1.0, neginf=-1.0)
         response = resp.masked_fill_(~valid, 0.0).numpy()  # resp is this call's own tensor
         result = TrackResult(matched, ok, cov.Sigma.double().numpy(), response, score, origin, flags, fb_error)

@@ -1,0 +1,53 @@
+"""Keep freed memory in the process heap instead of handing it back to the kernel (glibc only).
+
+A track step allocates and frees tens of MB of short-lived arrays (search windows, response maps,
+exp buffers), most of them larger than glibc's mmap threshold. glibc returns such blocks to the
+kernel on free, so the next step's arrays fault fresh zeroed pages back in: about 4,600 page faults
+per 1000-keypoint step, and a 41x41 NCC map step (depthwise conv on new input) took 21.5 ms of CPU
+instead of 13 ms (benchmarks/bench_frontend.py, README "Front-end"). Raising the mmap and trim
+thresholds makes those blocks come from, and go back to, the heap, which is reused warm.
+
+The setting is process-wide and only changes when memory goes back to the kernel: up to
+`TRIM_THRESHOLD` bytes of freed heap stay mapped. Set MOMENTBA_KEEP_HEAP=0 to leave malloc alone.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import logging
+import os
+
+log = logging.getLogger(__name__)
+
+#: glibc mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+#: blocks up to this size come from the heap (glibc's maximum on 64-bit: 32 MiB)
+MMAP_THRESHOLD = 32 << 20
+#: free memory at the top of the heap kept before glibc trims it
+TRIM_THRESHOLD = 256 << 20
+
+_applied: bool | None = None
+
+
+def keep_freed_memory() -> bool:
+    """Apply the thresholds once per process; True when they are in force (glibc, not opted out)."""
+    global _applied
+    if _applied is None:
+        _applied = _apply()
+    return _applied
+
+
+def _apply() -> bool:
+    if os.environ.get("MOMENTBA_KEEP_HEAP", "1") == "0":
+        log.debug("MOMENTBA_KEEP_HEAP=0: malloc thresholds left alone")
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        log.debug("no glibc mallopt here: malloc thresholds left alone")
+        return False
+    ok = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
+    log.debug("malloc mmap threshold %d B, trim threshold %d B: %s", MMAP_THRESHOLD, TRIM_THRESHOLD,
+              "set" if ok else "refused")
+    return ok
