@@ -82,12 +82,14 @@ def evaluate(pairs, trackers, truth_fn, common_detector=None, progress=True, lab
 
 
 def error_sources(tracker, pairs, truth_fn, progress=False):
-    """Per valid track of `tracker` (learned or ncc, own detector): error (px) and the features it is
-    binned by. Returns a dict of (M,) arrays."""
+    """Per valid track of a copy of `tracker` (learned or ncc, own detector) without the ratio test:
+    error (px) and the features it is binned by. Returns a dict of (M,) arrays and the pair count."""
     import torch
 
     from momentba_plugin.frontend import SimilarityTracker
 
+    n = tracker.detector_options.num_features
+    tracker = SimilarityTracker(tracker.kind, n, weights=tracker.options.weights, min_peak_ratio=1.0)
     primary_only = SimilarityTracker(tracker.kind, 100_000, weights=tracker.options.weights, fill_texture=np.inf)
     cols = {k: [] for k in ("err", "fill", "score", "fb", "trace", "jump", "margin")}
     for a, b, ctx in tqdm(pairs, desc="error sources", disable=not progress, leave=False):
@@ -105,14 +107,17 @@ def error_sources(tracker, pairs, truth_fn, progress=False):
         cols["trace"].append(np.trace(res.cov[ok], axis1=1, axis2=2))
         cols["jump"].append(np.linalg.norm(res.origin[ok] - kps[ok], axis=1))
         cols["margin"].append(res.score[ok] - second)
-    return {k: np.concatenate(v) for k, v in cols.items()}
+    feats = {k: np.concatenate(v) for k, v in cols.items()}
+    feats["margin_tau"] = feats.pop("margin") / tracker.tau  # ln of the softmax probability ratio
+    return feats, len(pairs)
 
 
-def error_source_table(feats) -> str:
-    """Markdown: per feature, quintile bins (or the two detector sources) with count and <=3 px."""
+def error_source_table(feats, n_pairs) -> str:
+    """Markdown: per feature, quintile bins (or the two detector sources) with count and <=3 px; then
+    the ratio test (TrackerOptions.min_peak_ratio) swept over thresholds: tracks per pair and <=3 px."""
     err = feats["err"]
     lines = ["| feature | bin | tracks | <=3 px | median px |", "| --- | --- | --- | --- | --- |"]
-    for name in ("fill", "score", "fb", "trace", "jump", "margin"):
+    for name in ("fill", "score", "fb", "trace", "jump", "margin_tau"):
         x = feats[name]
         if name == "fill":
             bins = [("score head", ~x), ("fill-in", x)]
@@ -124,6 +129,12 @@ def error_source_table(feats) -> str:
         for label, m in bins:
             if m.any():
                 lines.append(f"| {name} | {label} | {int(m.sum())} | {np.mean(err[m] <= 3):.2f} | {np.median(err[m]):.2f} |")
+    lines += ["", "| min_peak_ratio | tracks/pair | <=3 px | score head <=3 px | fill-in <=3 px |", "| --- | --- | --- | --- | --- |"]
+    for ratio in (1.0, 1.5, 2.0, 3.0, 5.0, 8.0):
+        keep = feats["margin_tau"] >= np.log(ratio)
+        part = lambda m: f"{np.mean(err[m] <= 3):.2f}" if m.any() else "-"
+        lines.append(f"| {ratio:g} | {keep.sum() / max(n_pairs, 1):.0f} | {part(keep)} | {part(keep & ~feats['fill'])} | "
+                     f"{part(keep & feats['fill'])} |")
     return "\n".join(lines)
 
 
@@ -201,7 +212,7 @@ def main(argv=None) -> int:
 
     def analyse(title, pairs, truth_fn):
         if args.analyse and "learned" in trackers:
-            table = error_source_table(error_sources(trackers["learned"], pairs, truth_fn, progress))
+            table = error_source_table(*error_sources(trackers["learned"], pairs, truth_fn, progress))
             out.extend([f"## Where the learned errors come from: {title} ({len(pairs)} pairs)", "", table, ""])
             print("\n".join(out[-4:]), flush=True)
 

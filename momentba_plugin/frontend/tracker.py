@@ -248,8 +248,9 @@ class SimilarityTracker:
             ok &= fb_error <= opt.fb_threshold
         ok &= _patch_std(ref.grey, kps, opt.patch_radius) > _MIN_PATCH_STD
         ratio = DEFAULT_PEAK_RATIO[self.kind] if opt.min_peak_ratio is None else opt.min_peak_ratio
-        if ratio > 1:
-            ok &= (cov.peak - second_peak(resp, valid)).numpy() >= self.tau * math.log(ratio)
+        if ratio > 1:  # only on the tracks still valid: the maps are copied
+            sel = np.flatnonzero(ok)
+            ok[sel] = (cov.peak[sel] - second_peak(resp[sel], valid[sel])).numpy() >= self.tau * math.log(ratio)
         score = np.nan_to_num(score, nan=-1.0, posinf=-1.0, neginf=-1.0)
         response = resp.masked_fill_(~valid, 0.0).numpy()  # resp is this call's own tensor
         result = TrackResult(matched, ok, cov.Sigma.double().numpy(), response, score, origin, flags, fb_error)
