@@ -1,19 +1,27 @@
-"""Covariance quality report: does Sigma tell the truth about the match error?
+"""Covariance quality report with the trackers' own responses: does Sigma tell the truth about the match error?
 
-    .venv/bin/python eval/covariance_quality.py [--calibration tau.yaml] [--frames 6] [--json OUT]
+    .venv/bin/python eval/covariance_quality.py [--trackers ncc learned] [--population valid]
+                                                [--calibration ncc.yaml ...] [--frames 6] [--json OUT]
 
-1. tau (anisotropic and isotropic) and the structure kind's scale are fitted (mean NEES = 2, see
-   `momentba calibrate`) on TRAINING synthetic scenes, unless --calibration gives tau.
-2. On HELD-OUT data — other synthetic scenes and seeds, HPatches v_graffiti (homography truth:
-   keypoints of image 1 against images 2 and 3, search centred on the true position plus a uniform
-   +-6 px offset, i.e. a prediction with error), and the TartanAir hospital clip (depth + pose
-   truth, consecutive frames, zero-motion prediction) — per kind: NEES mean / median, the fraction
-   inside the 95% ellipse (chi^2_2 5.991; target 0.95 +- 0.03), the DAC-style check (10 equal-count
-   bins by lambda_max: measured RMS error along the major axis vs predicted sqrt(mean lambda_max),
-   Spearman rank correlation, target >= 0.9), and for matches on 'edge' texture the error variance
+Per tracker (`SimilarityTracker(kind)` with its shipped settings: detector, coarse-to-fine search,
+validity gates, covariance eigenvalues clamped to [0.25, 100] px^2):
+1. Samples on TRAINING synthetic scenes (room, corridor; seed 1): the tracker's keypoints of frame
+   i tracked into frame i+1 (zero-motion prediction), truth from depth + poses
+   (`momentba calibrate`'s `sequence_samples`). tau is fitted there (mean NEES = 2) over both
+   populations ('valid': every track the tracker keeps whose truth lies in its search window;
+   'inliers': those with error <= 3 px); --population picks the one the quality tables use, unless
+   --calibration gives a `momentba calibrate` YAML for the tracker. The other kinds' parameters
+   (isotropic tau, structure scale) are fitted the same way.
+2. On HELD-OUT data — other synthetic scenes and seed (office, warehouse, boxes, street; seed 2), the
+   TartanAir hospital clip (depth + poses, 2x --frames frames) and HPatches v_graffiti (homography
+   truth; keypoints of image 1 tracked into images 2 and 3 from a prediction = truth + uniform +-6 px)
+   — over the 'valid' tracks: NEES mean / median, the fraction inside the 95% ellipse (chi^2_2 5.991;
+   target 0.95 +- 0.03), the DAC check (10 equal-count bins by lambda_max: RMS error along the major
+   axis vs predicted sqrt(mean lambda_max), Spearman >= 0.9), and on 'edge' texture the error variance
    along / across the major axis next to the predicted one.
-Only matches whose true position lies inside the +-20 px search window count (others are
-prediction failures). Responses: plain NCC (9x9 patches, 41x41 maps) until the tracker exists.
+3. Gross errors (> 5 px): their share among all tracks with truth and among all valid ones, truth
+   inside the window or not (what the tracker's gates let through); the coverage of every valid
+   track, and of the valid tracks within 5 px (sub-pixel over-confidence vs gross mismatches).
 Prints markdown tables.
 """
 from __future__ import annotations
@@ -21,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -30,139 +39,228 @@ from scipy.stats import spearmanr
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from momentba_plugin.commands.calibrate import fit_tau, match_errors  # noqa: E402
+from momentba_plugin.commands.calibrate import fit_population, population, sequence_samples, track_samples  # noqa: E402
+from momentba_plugin.covariance import locate_peaks  # noqa: E402
+from momentba_plugin.covariance.calibration import Samples, covariances, match_errors  # noqa: E402
 from momentba_plugin.covariance.nees import CHI2_2_95, nees  # noqa: E402
-from momentba_plugin.commands.covstats import Matches, collect_matches, detect_keypoints, match_pair  # noqa: E402
-from momentba_plugin.covariance import locate_peaks, make_covariance  # noqa: E402
-from momentba_plugin.frontend.image import to_grey_float32  # noqa: E402
+from momentba_plugin.frontend.tracker import SimilarityTracker  # noqa: E402
 from momentba_plugin.io import load_sequence  # noqa: E402
 
-R = 20
 TRAIN = ["synthetic:room:{n}:1", "synthetic:corridor:{n}:1"]
 HELD_OUT = ["synthetic:office:{n}:2", "synthetic:warehouse:{n}:2", "synthetic:boxes:{n}:2", "synthetic:street:{n}:2"]
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 KINDS = ("anisotropic", "isotropic", "constant", "structure")
+INLIER_PX = 3.0
+GROSS_PX = 5.0
 
 
-def sequence_matches(spec: str, frames: int, features: int) -> Matches:
-    m = collect_matches(load_sequence(spec), max_frames=frames, features=features, search_radius=R, need_groundtruth=True)
-    return m.select(m.inside_window(R))
+def synthetic_samples(tracker, specs, frames):
+    return Samples.concat([sequence_samples(load_sequence(s.format(n=frames)), tracker, max_frames=frames) for s in specs])
 
 
-def hpatches_matches(folder: Path, targets=(2, 3), features=500, offset=6.0, seed=0) -> Matches:
-    """Keypoints of image 1 matched in image k around H_1_k x + uniform(+-offset) (truth = H_1_k x)."""
+def hpatches_samples(tracker, folder: Path, target: int, offset=6.0, seed=0) -> Samples:
+    """The tracker's keypoints of image 1 tracked into image `target` from truth + uniform(+-offset)."""
     import cv2
 
-    rng = np.random.default_rng(seed)
     img1 = cv2.imread(str(folder / "1.ppm"))
-    kp = detect_keypoints(np.rint(to_grey_float32(img1) * 255).astype(np.uint8), features)
-    parts = []
-    for k in targets:
-        imgk = cv2.imread(str(folder / f"{k}.ppm"))
-        H = np.loadtxt(folder / f"H_1_{k}")
-        p = np.c_[kp, np.ones(len(kp))] @ H.T
-        truth = p[:, :2] / p[:, 2:3]
-        inside = (truth >= 0).all(1) & (truth[:, 0] <= imgk.shape[1] - 1) & (truth[:, 1] <= imgk.shape[0] - 1)
-        centres = truth + rng.uniform(-offset, offset, truth.shape)
-        resp, valid, origin = match_pair(img1, imgk, kp[inside], centres[inside], search_radius=R)
-        n = int(inside.sum())
-        parts.append(Matches(resp, valid, origin, kp[inside], np.full(n, -1, np.int8), truth[inside],
-                             np.full(n, k), f"hpatches 1-{k}"))
-    m = Matches.concat(parts)
-    return m.select(m.inside_window(R))
+    imgk = cv2.imread(str(folder / f"{target}.ppm"))
+    kps = tracker.detect(img1)
+    H = np.loadtxt(folder / f"H_1_{target}")
+    p = np.c_[kps, np.ones(len(kps))] @ H.T
+    truth = p[:, :2] / p[:, 2:3]
+    inside = (truth >= 0).all(1) & (truth[:, 0] <= imgk.shape[1] - 1) & (truth[:, 1] <= imgk.shape[0] - 1)
+    kps, truth = kps[inside], truth[inside]
+    predicted = truth + np.random.default_rng(seed).uniform(-offset, offset, truth.shape)
+    return track_samples(tracker, img1, imgk, kps, truth, predicted=predicted, source=f"hpatches 1-{target}")
 
 
-def quality(matches: Matches, model, peaks) -> dict:
-    """NEES, 95% coverage, DAC bins and the edge along/across check for one kind."""
-    e, S, keep = match_errors(matches, model, peaks)
+def quality(samples: Samples, model, peaks, keep) -> dict:
+    """NEES, 95% coverage, DAC bins and the edge along/across check over the samples in `keep`."""
+    e = match_errors(samples, peaks)[keep]
+    S = covariances(model, peaks)[keep]
     q = nees(e, S)
-    out = {"n": len(q), "nees_mean": float(q.mean()), "nees_median": float(np.median(q)),
+    out = {"n": int(len(q)), "nees_mean": float(q.mean()), "nees_median": float(np.median(q)),
            "in95": float((q <= CHI2_2_95).mean())}
     lam, V = np.linalg.eigh(S)  # ascending: V[:, :, 1] major axis
     along = np.einsum("ni,ni->n", e, V[:, :, 1])
     across = np.einsum("ni,ni->n", e, V[:, :, 0])
-    order = np.argsort(lam[:, 1], kind="stable")
-    bins = np.array_split(order, 10)
+    bins = np.array_split(np.argsort(lam[:, 1], kind="stable"), 10)
     pred = np.array([np.sqrt(lam[b, 1].mean()) for b in bins])
     meas = np.array([np.sqrt(np.mean(along[b] ** 2)) for b in bins])
     out["dac_pred_sigma"] = pred.round(3).tolist()
     out["dac_rms_error"] = meas.round(3).tolist()
     out["dac_spearman"] = float(spearmanr(pred, meas).statistic) if np.ptp(pred) > 0 else float("nan")
-    edge = matches.label[keep] == 2
+    edge = samples.meta["label"][keep] == 2
     if edge.sum() >= 20:
         out["edge"] = {"n": int(edge.sum()), "var_along": float(np.var(along[edge])), "var_across": float(np.var(across[edge])),
                        "pred_along": float(lam[edge, 1].mean()), "pred_across": float(lam[edge, 0].mean())}
     return out
 
 
-def fit_models(train: Matches, cal: dict | None) -> dict:
-    """Model per kind; tau / structure_scale fitted on `train` unless given in `cal`."""
-    models = {}
+def gross_errors(samples: Samples, model, peaks) -> dict:
+    """Gross errors (> GROSS_PX) among all tracks with truth and among the tracker-valid ones (truth
+    anywhere), and the NEES of the valid tracks within GROSS_PX."""
+    e = match_errors(samples, peaks)
+    err = np.linalg.norm(np.nan_to_num(e, nan=np.inf), axis=1)
+    valid = samples.meta["tracker_valid"] & np.isfinite(err)
+    gross = err > GROSS_PX
+    small = valid & ~gross
+    S = covariances(model, peaks)
+    q_valid = nees(e[valid], S[valid])
+    q = nees(e[small], S[small])
+    return {"tracks": int(len(err)), "valid": int(valid.sum()),
+            "valid_outside_window": int((valid & ~samples.meta["in_window"]).sum()),
+            "in95_all_valid": float((q_valid <= CHI2_2_95).mean()),
+            "gross_all": float(gross.mean()), "gross_valid": float(gross[valid].mean()),
+            "gross_caught": float(1.0 - (gross & valid).sum() / max(1, gross.sum())),
+            "in95_within_5px": float((q <= CHI2_2_95).mean()), "nees_median_within_5px": float(np.median(q)),
+            "median_error_within_5px": float(np.median(err[small])),
+            "at_eig_min_within_5px": float(np.mean(np.linalg.eigvalsh(S[small])[:, 0] <= model.eig_min * (1 + 1e-6)))}
+
+
+def fit_models(train: Samples, tracker, population_name: str, tau: float | None) -> tuple[dict, dict]:
+    """(model per kind, fitted parameters): the tracker's covariance settings with tau / structure_scale
+    fitted on `train` over the population (tau of the anisotropic kind given by `tau` when not None)."""
+    with torch.inference_mode():
+        e = match_errors(train, locate_peaks(train.response, train.valid))
+    base = tracker.covariance
+    fits = {}
     for kind in ("anisotropic", "isotropic"):
-        if cal is not None:
-            models[kind] = make_covariance(kind, tau=cal["tau"], sigma_w=cal.get("sigma_w", 15.0))
-        else:
-            tau, _, _ = fit_tau(train, lambda t, k=kind: make_covariance(k, tau=t))
-            models[kind] = make_covariance(kind, tau=tau)
-    models["constant"] = make_covariance("constant")
-    scale, _, _ = fit_tau(train, lambda s: make_covariance("structure", structure_scale=s), bounds=(1e-5, 10.0))
-    models["structure"] = make_covariance("structure", structure_scale=scale)
-    return models
+        if kind == "anisotropic" and tau is not None:
+            fits[kind] = tau
+            continue
+        fits[kind] = fit_population(train, lambda t, k=kind: replace(base, kind=k, tau=t), population_name, INLIER_PX, e)[0].tau
+    fits["structure"] = fit_population(train, lambda s: replace(base, kind="structure", structure_scale=s),
+                                       population_name, INLIER_PX, e, bounds=(1e-5, 10.0))[0].tau
+    models = {"anisotropic": replace(base, kind="anisotropic", tau=fits["anisotropic"]),
+              "isotropic": replace(base, kind="isotropic", tau=fits["isotropic"]),
+              "constant": replace(base, kind="constant"),
+              "structure": replace(base, kind="structure", structure_scale=fits["structure"])}
+    return models, fits
+
+
+def calibration_taus(paths) -> dict:
+    """{tracker kind: tau} from `momentba calibrate` YAML files (VO configs)."""
+    from momentba_plugin.vo.config import load_config
+
+    out = {}
+    for path in paths or ():
+        fe = load_config(path).frontend
+        out[fe.kind] = float(fe.options["tau"])
+    return out
+
+
+def evaluate_tracker(kind: str, args, given_tau) -> dict:
+    tracker = SimilarityTracker(kind, num_features=args.features)
+    shipped_tau = tracker.tau
+    train = synthetic_samples(tracker, TRAIN, args.frames)
+    with torch.inference_mode():
+        train_peaks = locate_peaks(train.response, train.valid)
+    e_train = match_errors(train, train_peaks)
+    taus = {name: fit_population(train, lambda t: replace(tracker.covariance, tau=t), name, INLIER_PX, e_train)[0].tau
+            for name in ("valid", "inliers")}
+    models, fits = fit_models(train, tracker, args.population, given_tau)
+    datasets = {"train (synthetic room, corridor)": train,
+                "held-out synthetic (office, warehouse, boxes, street)": synthetic_samples(tracker, HELD_OUT, args.frames)}
+    if (DATA / "tartanair_hospital_P000").is_dir():
+        datasets["TartanAir hospital P000"] = sequence_samples(load_sequence(str(DATA / "tartanair_hospital_P000")),
+                                                               tracker, max_frames=2 * args.frames)
+    if (DATA / "hpatches_v_graffiti").is_dir():
+        for k in (2, 3):
+            datasets[f"HPatches v_graffiti 1-{k}"] = hpatches_samples(tracker, DATA / "hpatches_v_graffiti", k)
+    results, tau_rows, gross = {}, {}, {}
+    for name, s in datasets.items():
+        with torch.inference_mode():
+            peaks = locate_peaks(s.response, s.valid)
+        keep = population(s, match_errors(s, peaks), "valid", INLIER_PX)
+        results[name] = {k: quality(s, models[k], peaks, keep) for k in KINDS}
+        tau_rows[name] = {f"{label} {t:.4g}": quality(s, replace(tracker.covariance, tau=t), peaks, keep)["in95"]
+                          for label, t in (("shipped", shipped_tau), ("fit on valid", taus["valid"]),
+                                           ("fit on inliers", taus["inliers"]))}
+        gross[name] = gross_errors(s, models["anisotropic"], peaks)
+    return {"shipped_tau": shipped_tau, "tau_by_population": taus, "fitted": fits, "tau_source":
+            "--calibration" if given_tau is not None else f"fit on the training scenes, '{args.population}' population",
+            "eig_min": tracker.covariance.eig_min, "eig_max": tracker.covariance.eig_max, "results": results,
+            "tau_choice_in95": tau_rows, "gross": gross}
+
+
+def print_tables(report: dict) -> None:
+    print("Covariance quality, anisotropic kind, over the valid tracks (truth inside the search window):\n")
+    print("| tracker | data | tau | n | NEES mean | NEES median | in 95% ellipse | DAC Spearman |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for kind, rep in report.items():
+        for name, per in rep["results"].items():
+            r = per["anisotropic"]
+            print(f"| {kind} | {name} | {rep['fitted']['anisotropic']:.4g} | {r['n']} | {r['nees_mean']:.3g} | "
+                  f"{r['nees_median']:.3g} | {r['in95']:.3f} | {r['dac_spearman']:.3f} |")
+    print("\nWhich tau: fraction inside the 95% ellipse at the shipped tau and at tau fitted (training scenes) on each population:\n")
+    names = list(next(iter(report.values()))["tau_choice_in95"])
+    for kind, rep in report.items():
+        cols = list(rep["tau_choice_in95"][names[0]])
+        print(f"| {kind} | " + " | ".join(cols) + " |")
+        print("| --- |" + " ---: |" * len(cols))
+        for name in names:
+            print(f"| {name} | " + " | ".join(f"{v:.3f}" for v in rep["tau_choice_in95"][name].values()) + " |")
+        print()
+    print("Kinds (parameters fitted on the training scenes): inside the 95% ellipse / DAC Spearman\n")
+    print("| tracker | data | " + " | ".join(KINDS) + " |")
+    print("| --- | --- |" + " --- |" * len(KINDS))
+    for kind, rep in report.items():
+        for name, per in rep["results"].items():
+            print(f"| {kind} | {name} | " + " | ".join(f"{per[k]['in95']:.3f} / {per[k]['dac_spearman']:.2f}" for k in KINDS) + " |")
+    print("\nDAC bins (anisotropic): predicted sigma_max (px) -> measured RMS error along the major axis (px)\n")
+    print("| tracker | data | predicted | measured |")
+    print("| --- | --- | --- | --- |")
+    for kind, rep in report.items():
+        for name, per in rep["results"].items():
+            r = per["anisotropic"]
+            print(f"| {kind} | {name} | {' '.join(f'{v:.2f}' for v in r['dac_pred_sigma'])} | "
+                  f"{' '.join(f'{v:.2f}' for v in r['dac_rms_error'])} |")
+    print("\nEdges (synthetic 'edge' texture, anisotropic): error variance along / across the major axis (px^2)\n")
+    print("| tracker | data | n | var along | var across | predicted along | predicted across |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
+    for kind, rep in report.items():
+        for name, per in rep["results"].items():
+            ed = per["anisotropic"].get("edge")
+            if ed:
+                print(f"| {kind} | {name} | {ed['n']} | {ed['var_along']:.3g} | {ed['var_across']:.3g} | "
+                      f"{ed['pred_along']:.3g} | {ed['pred_across']:.3g} |")
+    print(f"\nGross errors (> {GROSS_PX:g} px) and the tracker's gates; coverage of the valid tracks within {GROSS_PX:g} px\n")
+    print("| tracker | data | tracks | valid | valid, truth outside window | in 95%, all valid | gross, all | gross, valid "
+          "| gross caught by gates | in 95% within 5 px | NEES median within 5 px | median error within 5 px "
+          "| Sigma at eig_min within 5 px |")
+    print("| --- | --- |" + " ---: |" * 11)
+    for kind, rep in report.items():
+        for name, g in rep["gross"].items():
+            print(f"| {kind} | {name} | {g['tracks']} | {g['valid']} | {g['valid_outside_window']} | {g['in95_all_valid']:.3f} | "
+                  f"{g['gross_all']:.3f} | "
+                  f"{g['gross_valid']:.3f} | {g['gross_caught']:.3f} | {g['in95_within_5px']:.3f} | "
+                  f"{g['nees_median_within_5px']:.3g} | {g['median_error_within_5px']:.3g} | {g['at_eig_min_within_5px']:.3f} |")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--calibration", help="tau.yaml from `momentba calibrate` (default: fit on the training scenes)")
-    ap.add_argument("--frames", type=int, default=6, help="frames per synthetic / TartanAir sequence")
+    ap.add_argument("--trackers", nargs="+", default=["ncc", "learned"], choices=["ncc", "learned"])
+    ap.add_argument("--population", default="valid", choices=["valid", "inliers"],
+                    help="tracks tau is fitted on (default valid; the report shows both)")
+    ap.add_argument("--calibration", nargs="*", help="tau YAMLs from `momentba calibrate` (per tracker kind)")
+    ap.add_argument("--frames", type=int, default=6, help="frames per synthetic sequence (TartanAir: twice)")
     ap.add_argument("--features", type=int, default=400)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads of the fits (the trackers use their own, 1)")
     ap.add_argument("--json", help="also write the numbers here")
     args = ap.parse_args(argv)
-    torch.set_num_threads(2)
-    cal = None
-    if args.calibration:
-        from momentba_plugin.commands.covstats import load_calibration
-
-        cal = load_calibration(args.calibration)
-    train = Matches.concat([sequence_matches(s.format(n=args.frames), args.frames, args.features) for s in TRAIN])
-    models = fit_models(train, cal)
-    datasets = {"train (synthetic room, corridor)": train}
-    datasets["held-out synthetic (office, warehouse, boxes, street)"] = Matches.concat(
-        [sequence_matches(s.format(n=args.frames), args.frames, args.features) for s in HELD_OUT])
-    if (DATA / "hpatches_v_graffiti").is_dir():
-        for k in (2, 3):
-            datasets[f"HPatches v_graffiti 1-{k}"] = hpatches_matches(DATA / "hpatches_v_graffiti", targets=(k,))
-    if (DATA / "tartanair_hospital_P000").is_dir():
-        datasets["TartanAir hospital P000"] = sequence_matches(str(DATA / "tartanair_hospital_P000"), args.frames * 2, args.features)
-
-    results = {}
-    for name, m in datasets.items():
-        with torch.inference_mode():
-            peaks = locate_peaks(m.response, m.valid)
-        results[name] = {k: quality(m, models[k], peaks) for k in KINDS}
-    params = {k: {"tau": models[k].tau} for k in ("anisotropic", "isotropic")}
-    params["structure"] = {"structure_scale": models["structure"].structure_scale}
-
-    print(f"Fitted on the training scenes: {json.dumps(params)}\n")
-    print("| data | kind | n | NEES mean | NEES median | in 95% ellipse | DAC Spearman |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
-    for name, per in results.items():
-        for k, r in per.items():
-            print(f"| {name} | {k} | {r['n']} | {r['nees_mean']:.3g} | {r['nees_median']:.3g} | {r['in95']:.3f} | {r['dac_spearman']:.3f} |")
-    print("\nDAC bins (anisotropic): predicted sigma_max (px) -> measured RMS error along the major axis (px)\n")
-    print("| data | predicted | measured |")
-    print("| --- | --- | --- |")
-    for name, per in results.items():
-        r = per["anisotropic"]
-        print(f"| {name} | {' '.join(f'{v:.2f}' for v in r['dac_pred_sigma'])} | {' '.join(f'{v:.2f}' for v in r['dac_rms_error'])} |")
-    print("\nEdges (synthetic 'edge' texture, anisotropic): error variance along / across the major axis (px^2)\n")
-    print("| data | n | var along | var across | predicted along | predicted across |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: |")
-    for name, per in results.items():
-        ed = per["anisotropic"].get("edge")
-        if ed:
-            print(f"| {name} | {ed['n']} | {ed['var_along']:.3g} | {ed['var_across']:.3g} | {ed['pred_along']:.3g} | {ed['pred_across']:.3g} |")
+    torch.set_num_threads(args.threads)
+    given = calibration_taus(args.calibration)
+    report = {}
+    for kind in args.trackers:
+        report[kind] = evaluate_tracker(kind, args, given.get(kind))
+        print(f"{kind}: shipped tau {report[kind]['shipped_tau']:.4g}; fitted {json.dumps(report[kind]['fitted'])} "
+              f"({report[kind]['tau_source']}); tau by population {json.dumps(report[kind]['tau_by_population'])}; "
+              f"eigenvalues clamped to [{report[kind]['eig_min']:g}, {report[kind]['eig_max']:g}] px^2", flush=True)
+    print()
+    print_tables(report)
     if args.json:
-        Path(args.json).write_text(json.dumps({"parameters": params, "results": results}, indent=2))
+        Path(args.json).write_text(json.dumps(report, indent=2))
     return 0
 
 

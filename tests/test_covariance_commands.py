@@ -1,17 +1,14 @@
-"""`momentba covstats` and `momentba calibrate` on rendered synthetic scenes (ground truth from the renderer)."""
+"""`momentba covstats` on rendered synthetic scenes (texture labels from the renderer) and
+`momentba calibrate`'s input checks (the fit itself: tests/test_tau_calibration.py)."""
 import contextlib
 import io
 import json
 
 import numpy as np
 import pytest
-import yaml
 
 from momentba_plugin.cli import main
-from momentba_plugin.commands.calibrate import fit_tau, match_errors
-from momentba_plugin.commands.covstats import MIXED, collect_matches, patch_label
-from momentba_plugin.covariance import make_covariance
-from momentba_plugin.io import load_sequence
+from momentba_plugin.commands.covstats import MIXED, patch_label
 
 
 @pytest.fixture(scope="module")
@@ -59,38 +56,6 @@ def test_patch_label_marks_patches_that_straddle_classes():
     assert got.tolist() == [0, MIXED, 2, MIXED, 0]  # x=11 sees column 15; the corner patch is clipped
 
 
-@pytest.fixture(scope="module")
-def room_matches():
-    m = collect_matches(load_sequence("synthetic:room:3:5"), max_frames=3, features=300, need_groundtruth=True)
-    return m.select(m.inside_window(20))
-
-
-def test_fitted_tau_gives_mean_nees_two(room_matches):
-    def model(t):
-        return make_covariance(tau=t)
-
-    tau, summary, bracketed = fit_tau(room_matches, model)
-    assert bracketed and 1e-3 < tau < 3.0
-    e, S, _ = match_errors(room_matches, model(tau))
-    q = np.einsum("ni,nij,nj->n", e, np.linalg.inv(S), e)  # independent of calibrate.nees
-    assert q.mean() == pytest.approx(2.0, rel=1e-3)
-    assert summary["n"] == len(q) > 300
-    # NEES falls as tau grows (a broader softmax, a larger Sigma)
-    e2, S2, _ = match_errors(room_matches, model(2 * tau))
-    assert np.einsum("ni,nij,nj->n", e2, np.linalg.inv(S2), e2).mean() < 2.0
-
-
-@pytest.mark.slow  # four tau fits (sigma_w sensitivity); fit_tau itself is tested above
-def test_calibrate_cli_writes_yaml(tmp_path, capsys):
-    out = tmp_path / "tau.yaml"
-    assert main(["calibrate", "synthetic:room:2:3", "--max-frames", "2", "--features", "200", "--out", str(out), "--quiet"]) == 0
-    cal = yaml.safe_load(out.read_text())
-    for key in ("tau", "sigma_w", "eig_min", "eig_max", "tracker", "nees_mean", "fraction_in_95", "n"):
-        assert key in cal
-    assert cal["nees_mean"] == pytest.approx(2.0, rel=1e-3) and cal["tracker"] == "ncc"
-    assert "tau =" in capsys.readouterr().out
-
-
 def test_calibrate_rejects_sequences_without_ground_truth(tmp_path, capsys):
     import cv2
 
@@ -104,3 +69,8 @@ def test_calibrate_rejects_sequences_without_ground_truth(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert "lack depth or a ground-truth pose" in err and "calibrat" in err
+
+
+def test_calibrate_rejects_kinds_without_tau(capsys):
+    assert main(["calibrate", "synthetic:room:2:3", "--covariance", "constant", "--quiet"]) == 2
+    assert "--covariance" in capsys.readouterr().err

@@ -1,152 +1,219 @@
-"""`momentba calibrate SEQUENCE...`: fit the softmax temperature tau on sequences with ground truth.
+"""`momentba calibrate SEQUENCE... --tracker learned|ncc --out tau.yaml`: fit the tracker's softmax
+temperature tau on sequences with ground truth (depth + poses, e.g. synthetic scenes).
 
-For each sequence: NCC matches of consecutive frames (see `covstats.collect_matches`), the true
-position of every keypoint from depth + poses, the error e = (matched - true) px. Matches whose
-true position lies outside the search window are left out (a prediction failure, which no
-covariance of that window can describe), as are maps without any estimate (NAN / EMPTY flags).
-tau is then fitted so that the mean normalised error e^T Sigma(tau)^-1 e equals 2 (chi^2 with
-2 dof): a grid over log10 tau brackets the crossing, bisection in log tau refines it. The
-sensitivity to sigma_w is reported by refitting at half and twice the given value.
+Samples: for each consecutive frame pair, the tracker's own keypoints (`detect`) of frame i, tracked
+into frame i+1 (`track`, zero-motion prediction, coarse-to-fine), the tracker's final response maps
+and their valid cells, and the true position of every keypoint from depth + poses (keypoints
+without a visible true position are not tracked). tau is fitted by `covariance.calibration.fit_tau`
+(mean NEES = 2) with the tracker's covariance settings (sigma_w, eig_min, eig_max), over one of two
+populations:
 
-Writes YAML: {tau, sigma_w, eig_min, eig_max, tracker, kind, nees_mean, nees_median,
-fraction_in_95, n, sequences, sigma_w_sensitivity}.
+  valid (default)  every track the tracker keeps (its gates: score, forward-backward, border) whose
+                   true position lies inside its search window
+  inliers          those with error <= --inlier-px (3) px
+
+Why valid: the tracker's output is what the BA receives, gates included, and the fraction inside
+the 95% ellipse is judged on it. With the tracker's eigenvalue floor (eig_min 0.25 px^2) the inlier
+NEES cannot reach 2 on synthetic scenes: their errors are far below 0.5 px (NCC median 0.12 px),
+so even tau -> 0 leaves the mean inlier NEES at 0.26 (ncc) / 1.5 (learned) and the fit stops at
+the grid's lower end; fitted on 'valid', tau gave 0.963 (ncc) / 0.952 (learned) inside the 95%
+ellipse on held-out synthetic scenes against 0.880 / 0.918 for the inlier fit
+(eval/covariance_quality.py). The mean over 'valid' is set in good part by the few gross errors
+the gates let through, so the inliers come out under-confident (coverage ~0.99); the report gives
+both populations at the fitted tau.
+
+Writes `--out` (tau.yaml) as a VO config, usable as `momentba run SEQ --config tau.yaml` (no other
+`--frontend`) or `SimilarityTracker(cfg.frontend.kind, covariance=cfg.frontend.covariance,
+**cfg.frontend.options)` with `cfg = momentba_plugin.vo.config.load_config("tau.yaml")`:
+
+    frontend: {kind: ncc, covariance: anisotropic, options: {tau: ..., sigma_w: 15.0, eig_min: 0.25, eig_max: 100.0}}
+
+and the fit's report (populations, sigma_w sensitivity, sequences) beside it as tau.report.yaml.
 """
 from __future__ import annotations
 
 import logging
-import math
-
-from momentba_plugin.covariance.nees import nees, nees_summary
 
 log = logging.getLogger(__name__)
 
-TAU_GRID = (1e-3, 3.0)
+#: NCC patch half-size of the texture label of a keypoint (as `momentba covstats`)
+LABEL_RADIUS = 4
 
 
 def add_arguments(parser):
     parser.add_argument("sequences", nargs="+", metavar="SEQUENCE",
                         help="sequences with depth and ground-truth poses (folders or synthetic:SCENE[:frames[:seed]])")
-    parser.add_argument("--sigma-w", type=float, default=15.0, help="window std, px (default 15)")
-    parser.add_argument("--eig-min", type=float, default=0.01, help="px^2 (default 0.01)")
-    parser.add_argument("--eig-max", type=float, default=400.0, help="px^2 (default 400)")
-    parser.add_argument("--covariance", default="anisotropic", help="kind whose tau is fitted (default anisotropic)")
-    parser.add_argument("--tracker", default="ncc", choices=["ncc"], help="response source (only ncc exists yet)")
+    parser.add_argument("--tracker", default="ncc", choices=["ncc", "learned"], help="whose responses (default ncc)")
+    parser.add_argument("--weights", default=None, help="learned tracker: weights folder (default: the shipped ones)")
+    parser.add_argument("--covariance", default="anisotropic", help="kind whose tau is fitted (anisotropic|isotropic)")
+    parser.add_argument("--population", default="valid", choices=["valid", "inliers"],
+                        help="tracks the mean NEES is taken over: valid (default) or inliers within --inlier-px")
+    parser.add_argument("--inlier-px", type=float, default=3.0, help="inlier error bound, px (default 3)")
+    parser.add_argument("--sigma-w", type=float, default=None, help="window std, px (default: the tracker's, 15)")
+    parser.add_argument("--eig-min", type=float, default=None, help="px^2 (default: the tracker's, 0.25)")
+    parser.add_argument("--eig-max", type=float, default=None, help="px^2 (default: the tracker's, 100)")
     parser.add_argument("--max-frames", type=int, default=10, help="frames per sequence (default 10)")
     parser.add_argument("--features", type=int, default=400, help="keypoints per frame (default 400)")
-    parser.add_argument("--out", default="tau.yaml", help="YAML to write (default tau.yaml)")
+    parser.add_argument("--out", default="tau.yaml", help="VO config YAML to write (default tau.yaml)")
 
 
-def match_errors(matches, model, peaks=None):
-    """(e (K, 2) px, Sigma (K, 2, 2) px^2 float64, keep (M,) bool) of the covariance step on M matches
-    with truth, for the K kept ones (NAN / EMPTY maps have no estimate); peaks: `locate_peaks` of matches.response, when already computed (they do not depend on tau)."""
-    import torch
-
-    from momentba_plugin.covariance import CovFlag, locate_peaks
-
-    with torch.inference_mode():
-        peaks = locate_peaks(matches.response, matches.valid) if peaks is None else peaks
-        res = model.covariance_at(peaks)
-    uv = matches.origin + res.mu.double().numpy() * model.cell_size
-    e = uv - matches.uv_true
-    keep = (res.flags.numpy() & int(CovFlag.NAN | CovFlag.EMPTY)) == 0
-    return e[keep], res.Sigma.double().numpy()[keep], keep
-
-
-def fit_tau(matches, make_model, target: float = 2.0, grid_points: int = 16, iterations: int = 14, bounds=TAU_GRID):
-    """tau with mean NEES = target, by a log-spaced grid then bisection in log tau.
-
-    make_model(tau) -> CovarianceModel (tau may stand for any parameter Sigma grows with, e.g.
-    structure_scale); bounds: its search interval. Returns (tau, summary dict at tau, bracketed: bool). When
-    no grid interval brackets the target, the grid point closest to it (in log NEES) is returned.
-    """
+def track_samples(tracker, image_a, image_b, kps, truth, *, predicted=None, labels=None, source=""):
+    """Samples of the tracker's tracks of kps (N, 2) px from image_a into image_b with true positions
+    truth (N, 2) px in image_b: its final response maps (re-correlated at the map origins it used, so
+    the valid cells are known), truth in map cells, and meta: tracker_valid (N,) bool, in_window (N,)
+    bool (truth inside the search window), label (N,) int8 (-1 without labels), source (N,) str."""
     import numpy as np
-    import torch
 
-    from momentba_plugin.covariance import locate_peaks
+    from momentba_plugin.covariance.calibration import Samples
 
-    with torch.inference_mode():
-        peaks = locate_peaks(matches.response, matches.valid)
-
-    def mean_nees(log_tau):
-        e, S, _ = match_errors(matches, make_model(float(10.0 ** log_tau)), peaks)
-        return nees(e, S).mean()
-
-    grid = np.linspace(math.log10(bounds[0]), math.log10(bounds[1]), grid_points)
-    values = np.array([mean_nees(g) for g in grid])
-    above = values > target
-    cross = np.nonzero(above[:-1] & ~above[1:])[0]  # NEES falls through the target as tau grows
-    if len(cross):
-        lo, hi = grid[cross[0]], grid[cross[0] + 1]
-        for _ in range(iterations):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if mean_nees(mid) > target else (lo, mid)
-        best, bracketed = 0.5 * (lo + hi), True
-    else:
-        best, bracketed = grid[np.argmin(np.abs(np.log(values / target)))], False
-        log.warning("mean NEES %.3g..%.3g over tau in [%g, %g] never crosses %g; using the closest grid point",
-                    values.min(), values.max(), 10 ** grid[0], 10 ** grid[-1], target)
-    tau = float(10.0 ** best)
-    e, S, _ = match_errors(matches, make_model(tau), peaks)
-    return tau, nees_summary(e, S), bracketed
+    res = tracker.track(image_a, image_b, kps, predicted)
+    R = tracker.options.search_radius
+    a, b = tracker.prepare(image_a), tracker.prepare(image_b)
+    response, valid = tracker.backend.responses(a.features, b.features, 0, kps, res.origin, R)
+    truth_cells = np.asarray(truth, dtype=np.float64) - res.origin + R
+    n = len(kps)
+    meta = {"tracker_valid": res.valid.copy(),
+            "in_window": (np.abs(truth_cells - R) <= R).all(1),
+            "label": np.full(n, -1, np.int8) if labels is None else np.asarray(labels, np.int8),
+            "source": np.full(n, source)}
+    return Samples(response, valid, truth_cells, meta)
 
 
-def calibration_matches(sequences, *, max_frames, features, search_radius=20, progress=False):
-    """NCC matches with ground truth inside the search window, over all `sequences` (specs or paths)."""
-    from momentba_plugin.commands.covstats import Matches, collect_matches
+def sequence_samples(sequence, tracker, *, max_frames: int, progress=False):
+    """`track_samples` of consecutive frame pairs of the first max_frames frames of a sequence with
+    depth and ground-truth poses (DatasetError otherwise); labels from the sequence's label images."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from momentba_plugin.commands.covstats import patch_label
+    from momentba_plugin.covariance.calibration import Samples
     from momentba_plugin.errors import DatasetError
-    from momentba_plugin.io import load_sequence
+    from momentba_plugin.geometry.correspondence import true_correspondences
 
+    n = min(len(sequence), int(max_frames))
+    if n < 2:
+        raise DatasetError(f"sequence '{sequence.name}': need at least 2 frames, got {n}")
+    gt = sequence.groundtruth
     parts = []
-    for spec in sequences:
-        m = collect_matches(load_sequence(spec), max_frames=max_frames, features=features,
-                            search_radius=search_radius, need_groundtruth=True, progress=progress)
-        inside = m.inside_window(search_radius)
-        log.info("%s: %d matches, %d with the true position inside the window", spec, len(m), int(inside.sum()))
-        parts.append(m.select(inside))
-    matches = Matches.concat(parts)
-    if len(matches) == 0:
-        raise DatasetError(f"calibrate: no match with ground truth inside the search window in {', '.join(sequences)}")
-    return matches
+    prev = sequence[0]
+    for i in tqdm(range(n - 1), desc=f"tracking {sequence.name}", disable=not progress, leave=False):
+        cur = sequence[i + 1]
+        if gt is None or prev.depth is None or not (np.isfinite(gt[i]).all() and np.isfinite(gt[i + 1]).all()):
+            raise DatasetError(f"sequence '{sequence.name}': frames {i}, {i + 1} lack depth or a ground-truth pose; "
+                               "calibration needs both")
+        kps = tracker.detect(prev.image)
+        uv, visible = true_correspondences(kps, prev.depth, gt[i], gt[i + 1], sequence.camera, depth_b=cur.depth)
+        kps = kps[visible]
+        labels = None if prev.labels is None else patch_label(prev.labels, kps, LABEL_RADIUS)
+        if len(kps):
+            parts.append(track_samples(tracker, prev.image, cur.image, kps, uv[visible], labels=labels,
+                                       source=f"{sequence.name}:{i}"))
+        prev = cur
+    if not parts:
+        raise DatasetError(f"sequence '{sequence.name}': no keypoint with a visible true position in {n} frames")
+    return Samples.concat(parts)
+
+
+def population(samples, fit_errors, name: str, inlier_px: float):
+    """(N,) bool population mask: 'valid' (tracker-valid, truth in the window) or 'inliers' (also
+    error <= inlier_px px); fit_errors: (N, 2) px."""
+    import numpy as np
+
+    from momentba_plugin.covariance.calibration import population_mask
+
+    keep = samples.meta["tracker_valid"] & samples.meta["in_window"] & population_mask(fit_errors)
+    if name == "inliers":
+        keep &= population_mask(fit_errors, inlier_px)
+    return np.asarray(keep)
+
+
+def fit_population(samples, make_model, name: str, inlier_px: float, errors, bounds=None):
+    """(TauFit, population mask) of `fit_tau` over the population `name`; errors: (N, 2) px;
+    bounds: the parameter's search interval (None: `calibration.TAU_BOUNDS`)."""
+    from momentba_plugin.covariance.calibration import TAU_BOUNDS, fit_tau
+    from momentba_plugin.errors import DatasetError
+
+    keep = population(samples, errors, name, inlier_px)
+    if not keep.any():
+        raise DatasetError(f"calibrate: no track in the '{name}' population out of {len(samples)}")
+    return fit_tau(samples.select(keep), make_model, bounds=bounds or TAU_BOUNDS), keep
 
 
 def run(args) -> int:
+    from dataclasses import replace
     from pathlib import Path
 
+    import torch
     import yaml
 
-    from momentba_plugin.covariance import make_covariance
+    from momentba_plugin.covariance import locate_peaks
+    from momentba_plugin.covariance.calibration import Samples, covariances, match_errors
+    from momentba_plugin.covariance.nees import nees_summary
     from momentba_plugin.errors import ConfigError
+    from momentba_plugin.frontend.tracker import SimilarityTracker
+    from momentba_plugin.io import load_sequence
 
-    if args.covariance in ("constant", "structure"):
-        raise ConfigError(f"--covariance: tau has no effect on the '{args.covariance}' kind; use anisotropic or isotropic")
-    opts = dict(eig_min=args.eig_min, eig_max=args.eig_max)
-    make_covariance(args.covariance, sigma_w=args.sigma_w, **opts)  # validate before the long part
-    matches = calibration_matches(args.sequences, max_frames=args.max_frames, features=args.features,
-                                  progress=not args.quiet)
-    tau, summary, bracketed = fit_tau(
-        matches, lambda t: make_covariance(args.covariance, tau=t, sigma_w=args.sigma_w, **opts))
+    if args.covariance not in ("anisotropic", "isotropic"):
+        raise ConfigError(f"--covariance: tau only shapes the anisotropic and isotropic kinds, got '{args.covariance}'")
+    if not args.inlier_px > 0:
+        raise ConfigError(f"--inlier-px: expected a number > 0, got {args.inlier_px}")
+    options = {k: v for k, v in (("sigma_w", args.sigma_w), ("eig_min", args.eig_min), ("eig_max", args.eig_max))
+               if v is not None}
+    if args.weights:
+        options["weights"] = args.weights
+    tracker = SimilarityTracker(args.tracker, num_features=args.features, covariance=args.covariance, **options)
+    torch.set_num_threads(tracker.options.threads)  # the fits below, as the tracker: 2 threads on a busy machine are 10x slower
+    base = tracker.covariance  # the tracker's covariance step; only tau changes below
+    samples = Samples.concat([sequence_samples(load_sequence(s), tracker, max_frames=args.max_frames,
+                                               progress=not args.quiet) for s in args.sequences])
+    with torch.inference_mode():
+        peaks = locate_peaks(samples.response, samples.valid)
+    e = match_errors(samples, peaks)
+
+    def at(sigma_w):
+        return lambda t: replace(base, tau=t, sigma_w=sigma_w)
+
+    fit, keep = fit_population(samples, at(base.sigma_w), args.population, args.inlier_px, e)
+    model = replace(base, tau=fit.tau)
+    Sigma = covariances(model, peaks)
+    populations = {}
+    for name in ("inliers", "valid"):
+        mask = population(samples, e, name, args.inlier_px)
+        populations[name] = {**nees_summary(e[mask], Sigma[mask]),
+                             "tau_fitted_on_it": fit.tau if name == args.population else
+                             fit_population(samples, at(base.sigma_w), name, args.inlier_px, e)[0].tau}
     sensitivity = []
-    for sw in (0.5 * args.sigma_w, 2.0 * args.sigma_w):
-        t, s, _ = fit_tau(matches, lambda t, sw=sw: make_covariance(args.covariance, tau=t, sigma_w=sw, **opts))
-        sensitivity.append({"sigma_w": sw, "tau": t, "fraction_in_95": s["fraction_in_95"], "nees_median": s["nees_median"]})
-    # tau fitted at sigma_w, applied unchanged at other sigma_w: how much the window matters
-    for sw in (0.5 * args.sigma_w, 2.0 * args.sigma_w):
-        e, S, _ = match_errors(matches, make_covariance(args.covariance, tau=tau, sigma_w=sw, **opts))
-        s = nees_summary(e, S)
-        sensitivity.append({"sigma_w": sw, "tau": tau, "fixed_tau": True, "nees_mean": s["nees_mean"],
-                            "fraction_in_95": s["fraction_in_95"]})
-    result = {"tau": tau, "sigma_w": args.sigma_w, "eig_min": args.eig_min, "eig_max": args.eig_max,
-              "tracker": args.tracker, "kind": args.covariance, **summary, "bracketed": bracketed,
-              "sequences": list(args.sequences), "max_frames": args.max_frames, "sigma_w_sensitivity": sensitivity}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(yaml.safe_dump(result, sort_keys=False))
-    print(f"tau = {tau:.5g} (sigma_w {args.sigma_w:g} px, {args.tracker}, {args.covariance}); on {summary['n']} matches: "
-          f"mean NEES {summary['nees_mean']:.3f}, median {summary['nees_median']:.3f}, "
-          f"inside the 95% ellipse {summary['fraction_in_95']:.3f}")
+    for sw in (0.5 * base.sigma_w, 2.0 * base.sigma_w):
+        refit, _ = fit_population(samples, at(sw), args.population, args.inlier_px, e)
+        same = covariances(replace(model, sigma_w=sw), peaks)
+        fixed = nees_summary(e[keep], same[keep])
+        sensitivity.append({"sigma_w": sw, "refitted_tau": refit.tau, "refitted_fraction_in_95": refit.summary["fraction_in_95"],
+                            "same_tau_nees_mean": fixed["nees_mean"], "same_tau_fraction_in_95": fixed["fraction_in_95"]})
+    tracker_options = {"tau": fit.tau, "sigma_w": base.sigma_w, "eig_min": base.eig_min, "eig_max": base.eig_max, **options}
+    config = {"frontend": {"kind": args.tracker, "covariance": args.covariance, "options": tracker_options}}
+    report = {"tracker": args.tracker, "covariance": args.covariance, "tau": fit.tau, "bracketed": fit.bracketed,
+              "population": args.population, "inlier_px": args.inlier_px, "populations": populations,
+              "tracks": len(samples), "tracker_valid": int(samples.meta["tracker_valid"].sum()),
+              "sigma_w_sensitivity": sensitivity, "sequences": list(args.sequences), "max_frames": args.max_frames,
+              "features": args.features, "tracker_options": tracker_options}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(f"# momentba calibrate: tau of the {args.tracker} tracker ({args.covariance}), mean NEES 2 over the "
+                   f"'{args.population}' tracks of {', '.join(args.sequences)}; report: {report_path(out).name}\n"
+                   + yaml.safe_dump(config, sort_keys=False))
+    report_path(out).write_text(yaml.safe_dump(report, sort_keys=False))
+    print(f"tau = {fit.tau:.5g} ({args.tracker}, {args.covariance}, sigma_w {base.sigma_w:g} px, eigenvalues "
+          f"[{base.eig_min:g}, {base.eig_max:g}] px^2), mean NEES 2 over the '{args.population}' tracks")
+    for name, s in populations.items():
+        print(f"  {name:<8} n {s['n']:>6}: mean NEES {s['nees_mean']:.3f}, median {s['nees_median']:.3f}, inside the "
+              f"95% ellipse {s['fraction_in_95']:.3f} (tau fitted on them: {s['tau_fitted_on_it']:.5g})")
     for row in sensitivity:
-        if row.get("fixed_tau"):
-            print(f"  sigma_w {row['sigma_w']:g} at the same tau: mean NEES {row['nees_mean']:.3f}, in 95% {row['fraction_in_95']:.3f}")
-        else:
-            print(f"  sigma_w {row['sigma_w']:g}: refitted tau {row['tau']:.5g}, in 95% {row['fraction_in_95']:.3f}")
-    print(f"wrote {args.out}")
+        print(f"  sigma_w {row['sigma_w']:g}: refitted tau {row['refitted_tau']:.5g} (in 95% {row['refitted_fraction_in_95']:.3f}); "
+              f"same tau: mean NEES {row['same_tau_nees_mean']:.3f}, in 95% {row['same_tau_fraction_in_95']:.3f}")
+    print(f"wrote {out} (momentba run SEQ --config {out}) and {report_path(out)}")
     return 0
+
+
+def report_path(out):
+    """tau.yaml -> tau.report.yaml (beside the config)."""
+    return out.with_name(out.stem + ".report.yaml")

@@ -11,14 +11,14 @@ that one label; a patch that straddles two classes (typically a "flat" wall pixe
 frame or a door: a detector needs gradient, and on a flat surface it finds it only at such borders)
 is MIXED and left out of the per-class statistics (counted in the output).
 
-This module also holds the match collection that `momentba calibrate` and
-`eval/covariance_quality.py` reuse (`collect_matches`, `Matches`).
+`momentba calibrate` and `eval/covariance_quality.py` use the tracker's own responses instead
+(`commands/calibrate.py`); they reuse `patch_label`.
 """
 from __future__ import annotations
 
 import json
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -46,31 +46,16 @@ def add_arguments(parser):
 class Matches:
     """NCC matches of consecutive frame pairs, concatenated over pairs (M matches).
 
-    response/valid: (M, S, S) float32 / bool torch maps; origin: (M, 2) int64 image position of map
-    cell (0, 0) in frame b; kp_a: (M, 2) keypoints in frame a (px); label: (M,) int8 texture class
-    of the keypoint's patch (-1 = no labels, MIXED = the patch straddles classes); uv_true: (M, 2) true position in frame b (NaN where unknown); pair: (M,) index of
-    frame a; source: name of the sequence.
+    response/valid: (M, S, S) float32 / bool torch maps; label: (M,) int8 texture class of the
+    keypoint's patch (-1 = no labels, MIXED = the patch straddles classes).
     """
 
     response: object
     valid: object
-    origin: object
-    kp_a: object
     label: object
-    uv_true: object
-    pair: object
-    source: str = ""
-    extra: dict = field(default_factory=dict)
 
     def __len__(self):
-        return len(self.kp_a)
-
-    def select(self, keep) -> "Matches":
-        import torch
-
-        k = torch.as_tensor(keep)
-        return Matches(self.response[k], self.valid[k], self.origin[keep], self.kp_a[keep], self.label[keep],
-                       self.uv_true[keep], self.pair[keep], self.source, dict(self.extra))
+        return len(self.label)
 
     @staticmethod
     def concat(parts) -> "Matches":
@@ -79,16 +64,7 @@ class Matches:
 
         parts = list(parts)
         return Matches(torch.cat([p.response for p in parts]), torch.cat([p.valid for p in parts]),
-                       np.concatenate([p.origin for p in parts]), np.concatenate([p.kp_a for p in parts]),
-                       np.concatenate([p.label for p in parts]), np.concatenate([p.uv_true for p in parts]),
-                       np.concatenate([p.pair for p in parts]), "+".join(sorted({p.source for p in parts})))
-
-    def inside_window(self, search_radius: int):
-        """(M,) bool: the true position is known and lies inside the search window (+-R px of the centre)."""
-        import numpy as np
-
-        d = self.uv_true - (self.origin + search_radius)
-        return np.isfinite(d).all(1) & (np.abs(d) <= search_radius).all(1)
+                       np.concatenate([p.label for p in parts]))
 
 
 def detect_keypoints(grey_u8, n: int):
@@ -127,50 +103,29 @@ def patch_label(labels, kp, radius: int):
     return np.where(pure, centre, MIXED).astype(np.int8)
 
 
-def match_pair(img_a, img_b, kp_a, centres, *, patch_radius=4, search_radius=20):
-    """NCC response maps of keypoints kp_a (frame a) around centres (frame b): (response, valid, origin)."""
-    from momentba_plugin.frontend.ncc_response import ncc_response_maps, response_origin
-
-    response, valid = ncc_response_maps(img_a, img_b, kp_a, centres, patch_radius, search_radius)
-    return response, valid, response_origin(centres, search_radius)
-
-
-def collect_matches(sequence, *, max_frames=10, features=400, search_radius=20, patch_radius=4,
-                    need_groundtruth=False, progress=False) -> Matches:
-    """Detect in frame i, NCC-match in frame i+1 around the same position, for the first
-    `max_frames` frames. Ground truth (uv_true) from depth + poses where the sequence has both;
-    with need_groundtruth a sequence without raises DatasetError."""
+def collect_matches(sequence, *, max_frames=10, features=400, search_radius=20, patch_radius=4, progress=False) -> Matches:
+    """Detect in frame i (`detect_keypoints`), NCC-match in frame i+1 around the same position, for
+    the first `max_frames` frames; labels from the sequence's label images where it has them."""
     import numpy as np
     from tqdm import tqdm
 
     from momentba_plugin.errors import DatasetError
     from momentba_plugin.frontend.image import to_grey_float32
-    from momentba_plugin.geometry.correspondence import true_correspondences
+    from momentba_plugin.frontend.ncc_response import ncc_response_maps
 
     n = min(len(sequence), int(max_frames))
     if n < 2:
         raise DatasetError(f"sequence '{sequence.name}': need at least 2 frames, got {n}")
-    gt = sequence.groundtruth
     parts = []
     prev = sequence[0]
     for i in tqdm(range(n - 1), desc=f"matching {sequence.name}", disable=not progress, leave=False):
         cur = sequence[i + 1]
-        grey = np.rint(to_grey_float32(prev.image) * 255).astype(np.uint8)
-        kp = detect_keypoints(grey, features)
-        response, valid, origin = match_pair(prev.image, cur.image, kp, kp, patch_radius=patch_radius,
-                                             search_radius=search_radius)
+        kp = detect_keypoints(np.rint(to_grey_float32(prev.image) * 255).astype(np.uint8), features)
+        response, valid = ncc_response_maps(prev.image, cur.image, kp, kp, patch_radius, search_radius)
         label = np.full(len(kp), -1, dtype=np.int8)
         if prev.labels is not None and len(kp):
             label = patch_label(prev.labels, kp, patch_radius)
-        uv_true = np.full((len(kp), 2), np.nan)
-        has_gt = (gt is not None and prev.depth is not None and np.isfinite(gt[i]).all() and np.isfinite(gt[i + 1]).all())
-        if has_gt and len(kp):
-            uv_b, visible = true_correspondences(kp, prev.depth, gt[i], gt[i + 1], sequence.camera, depth_b=cur.depth)
-            uv_true[visible] = uv_b[visible]
-        elif need_groundtruth:
-            raise DatasetError(f"sequence '{sequence.name}': frames {i}, {i + 1} lack depth or a ground-truth pose; "
-                               "calibration needs both")
-        parts.append(Matches(response, valid, origin, kp, label, uv_true, np.full(len(kp), i), sequence.name))
+        parts.append(Matches(response, valid, label))
         prev = cur
     return Matches.concat(parts)
 
@@ -234,14 +189,15 @@ def save_histograms(stats: dict, label, path: Path, title: str) -> None:
 
 
 def load_calibration(path) -> dict:
-    """The tau.yaml of `momentba calibrate` as a dict; ConfigError naming the file otherwise."""
+    """Covariance options {tau, sigma_w, eig_min, eig_max} (those present) of a `momentba calibrate`
+    YAML (a VO config: frontend.options); ConfigError naming the file otherwise."""
     from momentba_plugin.errors import ConfigError
-    from momentba_plugin.yamlfile import read_yaml
+    from momentba_plugin.vo.config import load_config
 
-    data = read_yaml(path, "calibration file")
-    if not isinstance(data, dict) or "tau" not in data:
-        raise ConfigError(f"calibration {path}: expected a mapping with a 'tau' field")
-    return data
+    options = load_config(path).frontend.options
+    if "tau" not in options:
+        raise ConfigError(f"calibration {path}: expected frontend.options.tau (a YAML written by `momentba calibrate`)")
+    return {k: options[k] for k in ("tau", "sigma_w", "eig_min", "eig_max") if k in options}
 
 
 def run(args) -> int:
@@ -255,8 +211,7 @@ def run(args) -> int:
         raise ConfigError(f"--max-frames: expected an integer >= 2, got {args.max_frames}")
     options = {"sigma_w": args.sigma_w}
     if args.calibration:
-        cal = load_calibration(args.calibration)
-        options.update({k: cal[k] for k in ("tau", "sigma_w", "eig_min", "eig_max") if k in cal})
+        options.update(load_calibration(args.calibration))
     if args.tau is not None:
         options["tau"] = args.tau
     model = make_covariance(args.covariance, **options)
