@@ -116,3 +116,74 @@ def test_learned_fills_low_texture_cells_up_to_num_features(tracker):
 def test_fill_texture_must_be_a_number():
     with pytest.raises(ConfigError, match="fill_texture"):
         SimilarityTracker("learned", fill_texture="3e-5")  # what YAML 1.1 makes of 3e-5
+
+
+# --- ratio test on the response map (frontend.ambiguity) -----------------------------------------
+def _bumps(centres, heights, size=41, sigma=1.5):
+    """Maximum of Gaussian bumps on a broad, strictly decreasing base about the first one (no plateau)."""
+    ys, xs = np.mgrid[0:size, 0:size]
+    (c0x, c0y) = centres[0]
+    out = 0.05 * np.exp(-((xs - c0x) ** 2 + (ys - c0y) ** 2) / (2 * 40.0 ** 2))
+    for (cx, cy), h in zip(centres, heights):
+        out = np.maximum(out, h * np.exp(-((xs - cx) ** 2 + (ys - cy) ** 2) / (2 * sigma ** 2)))
+    return out
+
+
+def test_second_peak_finds_the_other_bump_and_ignores_the_main_peaks_slope():
+    import torch
+
+    from momentba_plugin.frontend.ambiguity import second_peak
+    maps = np.stack([_bumps([(20, 20), (30, 8)], [0.9, 0.6]),   # a second bump 15.6 cells away
+                     _bumps([(20, 20)], [0.9]),                 # one smooth bump: no second maximum
+                     _bumps([(20, 20), (22, 20)], [0.9, 0.8])])  # two within 2.5 cells count as one
+    got = second_peak(torch.from_numpy(maps).float()).numpy()
+    assert got[0] == pytest.approx(0.6, abs=1e-6)
+    assert got[1] == -np.inf and got[2] == -np.inf
+    # masked cells are ignored: hiding the second bump leaves none
+    valid = torch.ones(maps.shape, dtype=torch.bool)
+    valid[0, :, 26:] = False
+    assert second_peak(torch.from_numpy(maps).float(), valid).numpy()[0] == -np.inf
+
+
+def test_second_peak_matches_a_brute_force_search_on_random_maps():
+    import torch
+
+    from momentba_plugin.frontend.ambiguity import second_peak
+    rng = np.random.default_rng(0)
+    maps = rng.random((50, 15, 19)).astype(np.float32)
+    maps[3, 4, 5] = np.nan
+    valid = rng.random(maps.shape) > 0.2
+    got = second_peak(torch.from_numpy(maps), torch.from_numpy(valid)).numpy()
+    C = np.where(valid & np.isfinite(maps), maps, -np.inf)
+    for i in range(len(C)):
+        by, bx = np.unravel_index(np.argmax(C[i]), C[i].shape)
+        best = -np.inf
+        for y in range(C.shape[1]):
+            for x in range(C.shape[2]):
+                nb = C[i, max(y - 1, 0):y + 2, max(x - 1, 0):x + 2]
+                if np.isfinite(C[i, y, x]) and C[i, y, x] >= nb.max() and (y - by) ** 2 + (x - bx) ** 2 > 2.5 ** 2:
+                    best = max(best, C[i, y, x])
+        assert got[i] == best
+
+
+def test_ratio_test_removes_wrong_tracks_on_a_synthetic_pair():
+    """Two frames of a synthetic scene with repetitive and weak texture (truth from depth + poses):
+    the ratio test (learned default) raises the fraction of valid tracks within 3 px and keeps most
+    of the correct ones."""
+    from momentba_plugin.geometry.correspondence import true_correspondences
+    from momentba_plugin.synth import render_sequence
+    seq = render_sequence("hospital", 3, seed=7, motion="aggressive", width=320, height=240)
+    fa, fb = seq.render(0), seq.render(2)
+    on = SimilarityTracker("learned", num_features=600, threads=1)
+    off = SimilarityTracker("learned", num_features=600, threads=1, min_peak_ratio=1.0)
+    kps = on.detect(fa.image)
+    truth, visible = true_correspondences(kps, fa.depth, seq.T_wc[0], seq.T_wc[2], seq.camera, fb.depth)
+    good = {}
+    for name, t in (("on", on), ("off", off)):
+        res = t.track(fa.image, fb.image, kps)
+        ok = res.valid & visible
+        err = np.linalg.norm(res.kps[ok] - truth[ok], axis=1)
+        good[name] = (np.mean(err <= 3.0), int((err <= 3.0).sum()), int(ok.sum()))
+    assert good["off"][2] > good["on"][2]  # it rejects something
+    assert good["on"][0] > good["off"][0] + 0.02, good
+    assert good["on"][1] >= 0.75 * good["off"][1]  # the synthetic sweep: about 79 % of the correct ones kept at ratio 2

@@ -10,6 +10,15 @@ from momentba_plugin.train.descriptors import TrainConfig, _bilinear_target, mak
 from momentba_plugin.train.pairs import homography_pair, random_homography, apply_homography
 from momentba_plugin.train.procedural import procedural_image
 
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Training steps with one thread: two OpenMP threads on the shared two cores made them 10-100x slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 TINY = dict(steps=4, batch=2, points=16, crop=(64, 96), render_fraction=0.0, pair_fraction=0.0,
             checkpoint_every=2, log_every=2,
             network={"c1": 4, "c2": 8, "c4": 8, "desc_dim": 8})
@@ -131,9 +140,7 @@ def test_moment_nll_gradient_reaches_the_network_and_tau_and_training_lowers_it(
     opt = torch.optim.Adam(model.parameters(), 3e-3)
     first = None
     for _ in range(30):
-        _, stats = batch_loss(model, cfg_nll, pairs, offsets)
-        from momentba_plugin.train import descriptors as d
-        loss, stats = d.batch_loss(model, cfg_nll, pairs, offsets)
+        loss, stats = batch_loss(model, cfg_nll, pairs, offsets)
         nll_only = loss - stats["ce"] - cfg_nll.score_weight * stats["bce"]
         first = stats["nll"] if first is None else first
         opt.zero_grad()
