@@ -184,58 +184,56 @@ def evaluate_tracker(kind: str, args, given_tau) -> dict:
             "tau_choice_in95": tau_rows, "gross": gross}
 
 
+def markdown_table(title: str, header, rows) -> None:
+    """Print `title`, then a markdown table: header (column names; the first two left-aligned) and rows of cells."""
+    header = list(header)
+    print(f"\n{title}\n")
+    print("| " + " | ".join(header) + " |")
+    print("| " + " | ".join("---" if i < 2 else "---:" for i in range(len(header))) + " |")
+    for row in rows:
+        print("| " + " | ".join(str(c) for c in row) + " |")
+
+
+def per_dataset(report: dict):
+    """(tracker kind, data name, its per-kind results) over the report."""
+    for kind, rep in report.items():
+        for name, per in rep["results"].items():
+            yield kind, name, per
+
+
 def print_tables(report: dict) -> None:
-    print("Covariance quality, anisotropic kind, over the valid tracks (truth inside the search window):\n")
-    print("| tracker | data | tau | n | NEES mean | NEES median | in 95% ellipse | DAC Spearman |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    markdown_table("Covariance quality, anisotropic kind, over the valid tracks (truth inside the search window):",
+                   ["tracker", "data", "tau", "n", "NEES mean", "NEES median", "in 95% ellipse", "DAC Spearman"],
+                   [(kind, name, f"{report[kind]['fitted']['anisotropic']:.4g}", r["n"], f"{r['nees_mean']:.3g}",
+                     f"{r['nees_median']:.3g}", f"{r['in95']:.3f}", f"{r['dac_spearman']:.3f}")
+                    for kind, name, per in per_dataset(report) for r in [per["anisotropic"]]])
     for kind, rep in report.items():
-        for name, per in rep["results"].items():
-            r = per["anisotropic"]
-            print(f"| {kind} | {name} | {rep['fitted']['anisotropic']:.4g} | {r['n']} | {r['nees_mean']:.3g} | "
-                  f"{r['nees_median']:.3g} | {r['in95']:.3f} | {r['dac_spearman']:.3f} |")
-    print("\nWhich tau: fraction inside the 95% ellipse at the shipped tau and at tau fitted (training scenes) on each population:\n")
-    names = list(next(iter(report.values()))["tau_choice_in95"])
-    for kind, rep in report.items():
-        cols = list(rep["tau_choice_in95"][names[0]])
-        print(f"| {kind} | " + " | ".join(cols) + " |")
-        print("| --- |" + " ---: |" * len(cols))
-        for name in names:
-            print(f"| {name} | " + " | ".join(f"{v:.3f}" for v in rep["tau_choice_in95"][name].values()) + " |")
-        print()
-    print("Kinds (parameters fitted on the training scenes): inside the 95% ellipse / DAC Spearman\n")
-    print("| tracker | data | " + " | ".join(KINDS) + " |")
-    print("| --- | --- |" + " --- |" * len(KINDS))
-    for kind, rep in report.items():
-        for name, per in rep["results"].items():
-            print(f"| {kind} | {name} | " + " | ".join(f"{per[k]['in95']:.3f} / {per[k]['dac_spearman']:.2f}" for k in KINDS) + " |")
-    print("\nDAC bins (anisotropic): predicted sigma_max (px) -> measured RMS error along the major axis (px)\n")
-    print("| tracker | data | predicted | measured |")
-    print("| --- | --- | --- | --- |")
-    for kind, rep in report.items():
-        for name, per in rep["results"].items():
-            r = per["anisotropic"]
-            print(f"| {kind} | {name} | {' '.join(f'{v:.2f}' for v in r['dac_pred_sigma'])} | "
-                  f"{' '.join(f'{v:.2f}' for v in r['dac_rms_error'])} |")
-    print("\nEdges (synthetic 'edge' texture, anisotropic): error variance along / across the major axis (px^2)\n")
-    print("| tracker | data | n | var along | var across | predicted along | predicted across |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
-    for kind, rep in report.items():
-        for name, per in rep["results"].items():
-            ed = per["anisotropic"].get("edge")
-            if ed:
-                print(f"| {kind} | {name} | {ed['n']} | {ed['var_along']:.3g} | {ed['var_across']:.3g} | "
-                      f"{ed['pred_along']:.3g} | {ed['pred_across']:.3g} |")
-    print(f"\nGross errors (> {GROSS_PX:g} px) and the tracker's gates; coverage of the valid tracks within {GROSS_PX:g} px\n")
-    print("| tracker | data | tracks | valid | valid, truth outside window | in 95%, all valid | gross, all | gross, valid "
-          "| gross caught by gates | in 95% within 5 px | NEES median within 5 px | median error within 5 px "
-          "| Sigma at eig_min within 5 px |")
-    print("| --- | --- |" + " ---: |" * 11)
-    for kind, rep in report.items():
-        for name, g in rep["gross"].items():
-            print(f"| {kind} | {name} | {g['tracks']} | {g['valid']} | {g['valid_outside_window']} | {g['in95_all_valid']:.3f} | "
-                  f"{g['gross_all']:.3f} | "
-                  f"{g['gross_valid']:.3f} | {g['gross_caught']:.3f} | {g['in95_within_5px']:.3f} | "
-                  f"{g['nees_median_within_5px']:.3g} | {g['median_error_within_5px']:.3g} | {g['at_eig_min_within_5px']:.3f} |")
+        choice = rep["tau_choice_in95"]
+        markdown_table(f"{kind}: inside the 95% ellipse at the shipped tau and at tau fitted on the training scenes "
+                       "over each population", ["data", *next(iter(choice.values()))],
+                       [(name, *(f"{v:.3f}" for v in row.values())) for name, row in choice.items()])
+    markdown_table("Kinds (parameters fitted on the training scenes): inside the 95% ellipse / DAC Spearman",
+                   ["tracker", "data", *KINDS],
+                   [(kind, name, *(f"{per[k]['in95']:.3f} / {per[k]['dac_spearman']:.2f}" for k in KINDS))
+                    for kind, name, per in per_dataset(report)])
+    markdown_table("DAC bins (anisotropic): predicted sigma_max (px) -> measured RMS error along the major axis (px)",
+                   ["tracker", "data", "predicted", "measured"],
+                   [(kind, name, " ".join(f"{v:.2f}" for v in r["dac_pred_sigma"]), " ".join(f"{v:.2f}" for v in r["dac_rms_error"]))
+                    for kind, name, per in per_dataset(report) for r in [per["anisotropic"]]])
+    markdown_table("Edges (synthetic 'edge' texture, anisotropic): error variance along / across the major axis (px^2)",
+                   ["tracker", "data", "n", "var along", "var across", "predicted along", "predicted across"],
+                   [(kind, name, ed["n"], *(f"{ed[k]:.3g}" for k in ("var_along", "var_across", "pred_along", "pred_across")))
+                    for kind, name, per in per_dataset(report) for ed in [per["anisotropic"].get("edge")] if ed])
+    markdown_table(f"Gross errors (> {GROSS_PX:g} px) and the tracker's gates; coverage of all valid tracks and of "
+                   f"those within {GROSS_PX:g} px",
+                   ["tracker", "data", "tracks", "valid", "valid, truth outside window", "in 95%, all valid",
+                    "gross, all", "gross, valid", "gross caught by gates", "in 95% within 5 px",
+                    "NEES median within 5 px", "median error within 5 px", "Sigma at eig_min within 5 px"],
+                   [(kind, name, g["tracks"], g["valid"], g["valid_outside_window"],
+                     *(f"{g[k]:.3f}" for k in ("in95_all_valid", "gross_all", "gross_valid", "gross_caught", "in95_within_5px")),
+                     f"{g['nees_median_within_5px']:.3g}", f"{g['median_error_within_5px']:.3g}",
+                     f"{g['at_eig_min_within_5px']:.3f}")
+                    for kind, rep in report.items() for name, g in rep["gross"].items()])
 
 
 def main(argv=None) -> int:

@@ -153,3 +153,25 @@ def test_covstats_reads_the_calibration(calibrated, capsys):
                  str(calibrated), "--quiet"]) == 0
     tau = load_config(calibrated).frontend.options["tau"]
     assert f"tau={tau:g}" in capsys.readouterr().out
+
+
+def test_training_calibration_uses_the_same_fit_on_inliers():
+    """train/calibrate.py (after `momentba train descriptors`): mean NEES 2 over the held-out tracks within
+    3 px, with the tracker's covariance settings, checked with np.linalg.inv."""
+    from momentba_plugin.frontend.learned import load_network
+    from momentba_plugin.frontend.tracker import TrackerOptions
+    from momentba_plugin.train.calibrate import INLIER_PX, calibrate_tau, held_out_tracks
+
+    net, _ = load_network()
+    tau, report = calibrate_tau(net, seed=10_000, pairs=4)
+    assert report["bracketed"] and 0.002 < tau < 0.5
+    opt = TrackerOptions()
+    assert (report["eig_min"], report["eig_max"], report["sigma_w"]) == (opt.eig_min, opt.eig_max, opt.sigma_w)
+    s = held_out_tracks(net, seed=10_000, pairs=4)
+    with torch.inference_mode():
+        res = make_covariance(tau=tau, sigma_w=opt.sigma_w, eig_min=opt.eig_min, eig_max=opt.eig_max).from_response(
+            s.response, s.valid)
+    e = res.mu.double().numpy() - s.truth
+    inl = np.linalg.norm(e, axis=1) <= INLIER_PX
+    q = np.einsum("ni,nij,nj->n", e[inl], np.linalg.inv(res.Sigma.double().numpy()[inl]), e[inl])
+    assert q.mean() == pytest.approx(2.0, rel=1e-3) and report["inlier_fraction"] == pytest.approx(inl.mean())
