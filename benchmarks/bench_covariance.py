@@ -91,7 +91,7 @@ def breakdown(C: torch.Tensor, repeats: int) -> list[tuple[str, float, float]]:
         ("window basis (N, 2, 3, 41)", lambda: window_basis(peaks.mu, (W, H), 1.0, 1.0 / 450)),
         ("bmm B_y @ E  (N, 3, 41) x (N, 41, 41)", lambda: torch.bmm(By, E)),
         ("bmm T @ B_x^T (N, 3, 41) x (N, 41, 3)", lambda: torch.bmm(T, Bx.transpose(1, 2))),
-        ("flat probe", lambda: flat_maps(C, E, peak, None, OPTS["tau"])),
+        ("flat probe", lambda: flat_maps(C, peak, None, OPTS["tau"])),
         ("eigenvalue clamp (closed form, small ops)", lambda: clamp_eigenvalues(raw, 0.01, 100.0)),
         ("locate_peaks total", lambda: locate_peaks(C)),
         ("covariance_at total (given peaks)", lambda: model.covariance_at(peaks)),

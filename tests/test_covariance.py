@@ -291,3 +291,23 @@ def test_far_negative_responses_float32_matches_float64(rng):
     for i, (_, S, _) in enumerate(brute_force(C, mu.numpy(), 0.01)):
         np.testing.assert_allclose(r64.raw[i].numpy(), S, rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(r32.raw.double(), r64.raw, rtol=1e-3, atol=1e-5)  # float32 logits: ~1e-5 tau
+
+
+def test_cache_blocked_passes_equal_the_autograd_path(rng):
+    # more maps than one block holds (CHUNK_CELLS / 41^2 = 77), some cut by a mask, one flat, one
+    # NaN outside its mask: the blocked no-grad evaluation must give what the one-pass autograd one gives
+    from momentba_plugin.covariance.moments import CHUNK_CELLS
+
+    n = 3 * CHUNK_CELLS // (H * W) + 5
+    C = torch.from_numpy(rng.uniform(-1, 1, (n, H, W))).float()
+    C[7] = 0.3
+    valid = torch.ones(n, H, W, dtype=torch.bool)
+    valid[::9, :, :6] = False
+    C[9, :, :3] = float("nan")  # outside the mask of map 9
+    mu = torch.from_numpy(rng.uniform(15, 25, (n, 2))).float()
+    opts = dict(tau=0.05, eig_min=0.01, eig_max=400.0, valid=valid, return_details=True)
+    blocked = moment_covariance(C, mu, **opts)
+    tracked = moment_covariance(C.clone().requires_grad_(True), mu, **opts)
+    assert torch.equal(blocked.flags, tracked.flags) and blocked.flags[7] & CovFlag.FLAT
+    torch.testing.assert_close(blocked.Sigma, tracked.Sigma.detach(), rtol=1e-5, atol=1e-6)
+    assert torch.isfinite(blocked.Sigma).all()

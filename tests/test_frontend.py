@@ -289,3 +289,21 @@ def test_lk_tracks_a_known_shift():
     res = lk.track(a, b, kps)
     err = np.linalg.norm(res.kps - (kps + shift), axis=1)
     assert res.valid.mean() > 0.8 and np.mean(err[res.valid] <= 0.5) > 0.9
+
+
+def test_learned_bf16_convolutions_stay_close_to_float32():
+    # the bfloat16 inference path (on where the CPU has AMX) against float32 on the same image:
+    # unit descriptors within 5e-4 (cosine), scores within 1e-2 of their spread (measured 3e-3)
+    import torch
+
+    from momentba_plugin.frontend import load_network
+    from momentba_plugin.frontend.network import bf16_is_fast
+
+    assert isinstance(bf16_is_fast(), bool)
+    net = load_network()[0].to(memory_format=torch.channels_last)
+    img = cv2.GaussianBlur(np.random.default_rng(5).random((96, 128)).astype(np.float32), (0, 0), 1.0)
+    s32, d32 = net.infer(img)
+    s16, d16 = net.infer(img, bf16=True)
+    cosine = np.einsum("ij,ij->i", d32, d16)
+    assert cosine.min() > 0.9995 and np.median(cosine) > 0.99995  # measured 0.99998, 0.999995
+    assert np.abs(s16 - s32).max() < 1e-2 * (s32.max() - s32.min())

@@ -14,9 +14,11 @@ Evaluation, in passes over the (N, H, W) maps (besides the argmax of the peak st
   4. every moment from two batched products: the window is separable, G = g_x(x) g_y(y), so
      M_ab = sum_y g_y dy^a (sum_x E g_x dx^b)  (a, b in 0..2), contracted over rows first
      (B_y (N, 3, H) @ E, then @ B_x^T), the cheaper order for MKL on CPU.
-Each g is normalised to 1 at the grid point nearest mu (exact, it cancels) so a mu outside the map
-does not underflow. Rare maps (NaN, empty, possibly flat) are handled on the side, never in the
-main passes.
+Without autograd (and when neither E's entropy nor P is asked for) passes 1-4 run on blocks of
+`CHUNK_CELLS` cells (about 100 41x41 maps, 0.7 MB) in one reused buffer, so passes 2-4 read the
+L2 cache instead of memory (1000 maps: 2.4 -> see README "Covariances"). Each g is normalised to 1
+at the grid point nearest mu (exact, it cancels) so a mu outside the map does not underflow. Rare
+maps (NaN, empty, possibly flat) are handled on the side, never in the main passes.
 """
 from __future__ import annotations
 
@@ -38,6 +40,8 @@ FLAT_TOL = 1e-6
 _FLOOR_MARGIN = 18.0
 #: sampling stride (cells) of the cheap test that picks the maps which may be flat
 _FLAT_PROBE_STRIDE = 8
+#: cells per block of the cache-blocked passes (float32: 0.7 MB; the block and its source fit a 2 MB L2)
+CHUNK_CELLS = 1 << 17
 #: CovFlag bit of each column of the flag matrix in `window_moments`
 _FLAG_BITS = torch.tensor([CovFlag.FLAT, CovFlag.NAN, CovFlag.EMPTY, CovFlag.UNDERFLOW, CovFlag.CLAMPED_MAX], dtype=torch.int32)
 
@@ -133,24 +137,23 @@ def window_moments(
         C = C.masked_fill(bad[:, None, None], 0.0)
         cmax = cmax.masked_fill(bad, 0.0)
 
-    # E = exp(C/tau - cmax/tau) in [E_floor, 1]; 0 outside valid. (In place after the one allocation:
-    # neither the add's nor the clamp's backward needs its output.)
-    inv_tau = 1.0 / tau
-    floor = logit_floor(dtype)
-    logits = torch.add((cmax * -inv_tau)[:, None, None], C, alpha=inv_tau).clamp_(min=floor)
-    if valid is not None:
-        logits = outside_to_neg_inf(logits, valid)
-    E = logits.exp() if want_entropy else logits.exp_()
-
     # Separable window: rows g_a of B (N, 2, 3, K), axis 0 = x (columns), 1 = y (rows), K = max(W, H).
     inv2s2 = 1.0 / (2.0 * sigma_w * sigma_w)
     B, d2_near = window_basis(mu, (W, H), cell_size, inv2s2)
     By, Bx = B[:, 1, :, :H], B[:, 0, :, :W]
-    M = torch.bmm(torch.bmm(By, E), Bx.transpose(1, 2))  # (N, 3, 3): M[a, b] = sum g_y dy^a E g_x dx^b
+
+    # E = exp(C/tau - cmax/tau) in [E_floor, 1], 0 outside valid; M (N, 3, 3): M[a, b] = sum g_y dy^a E g_x dx^b.
+    floor = logit_floor(dtype)
+    tracked = torch.is_grad_enabled() and (C.requires_grad or B.requires_grad)
+    if tracked or want_entropy or want_P:
+        logits, E = exp_logits(C, cmax, valid, 1.0 / tau, floor, keep_logits=want_entropy)
+        M = torch.bmm(torch.bmm(By, E), Bx.transpose(1, 2))
+    else:
+        M = blocked_moments(C, cmax, valid, By, Bx, 1.0 / tau, floor)
 
     Z = M[:, 0, 0]
     underflow = ~(Z > math.exp(floor) * H * W) & ~bad  # no more mass than floored cells make (or NaN)
-    flat = flat_maps(C, E, cmax, valid, tau) & ~bad & ~underflow
+    flat = flat_maps(C, cmax, valid, tau) & ~bad & ~underflow
     broken = bad | underflow  # no distribution at all
     uninformative = broken | flat  # flat: a distribution, but the window alone shaped it
     Zs = Z.masked_fill(broken, 1.0)
@@ -182,6 +185,36 @@ def window_moments(
     return res
 
 
+def exp_logits(C, cmax, valid, inv_tau: float, floor: float, keep_logits: bool = False, out=None):
+    """(logits, E) of maps C (n, H, W): logits = max(C/tau - cmax/tau, floor), -inf outside `valid`;
+    E = exp(logits), in place of the logits unless keep_logits.
+    out: optional buffer (n, H, W) for the logits (no autograd then). In place after the one
+    allocation: neither the add's nor the clamp's backward needs its output."""
+    shift = (cmax * -inv_tau)[:, None, None]
+    logits = torch.add(shift, C, alpha=inv_tau) if out is None else torch.add(shift, C, alpha=inv_tau, out=out)
+    logits = logits.clamp_(min=floor)
+    if valid is not None:
+        logits = outside_to_neg_inf(logits, valid)
+    return logits, (logits.exp() if keep_logits else logits.exp_())
+
+
+def blocked_moments(C, cmax, valid, By, Bx, inv_tau: float, floor: float) -> torch.Tensor:
+    """M (N, 3, 3) = By E Bx^T of `exp_logits`, computed on blocks of CHUNK_CELLS cells in one reused
+    buffer, so that the clamp, mask, exp and product passes stay in cache. No autograd."""
+    N, H, W = C.shape
+    step = max(1, CHUNK_CELLS // max(H * W, 1))
+    buf = torch.empty((min(step, N), H, W), dtype=C.dtype, device=C.device)
+    rows = torch.empty((min(step, N), By.shape[1], W), dtype=C.dtype, device=C.device)
+    M = torch.empty((N, By.shape[1], Bx.shape[1]), dtype=C.dtype, device=C.device)
+    BxT = Bx.transpose(1, 2)
+    for a in range(0, N, step):
+        b = min(a + step, N)
+        n = b - a
+        _, E = exp_logits(C[a:b], cmax[a:b], None if valid is None else valid[a:b], inv_tau, floor, out=buf[:n])
+        torch.bmm(torch.bmm(By[a:b], E, out=rows[:n]), BxT[a:b], out=M[a:b])
+    return M
+
+
 def logit_floor(dtype: torch.dtype) -> float:
     """Smallest logit C/tau - max C/tau evaluated: log(tiny) + _FLOOR_MARGIN (about -69 in float32, -690
     in float64). Cells below it weigh E_floor instead of less; their share of any moment is below
@@ -206,19 +239,19 @@ def window_basis(mu: torch.Tensor, size: tuple[int, int], cell_size: float, inv2
     return torch.stack([g, gd, gd * d], 2), d2_near
 
 
-def flat_maps(C: torch.Tensor, E: torch.Tensor, cmax: torch.Tensor, valid: torch.Tensor | None, tau: float) -> torch.Tensor:
+def flat_maps(C: torch.Tensor, cmax: torch.Tensor, valid: torch.Tensor | None, tau: float) -> torch.Tensor:
     """(N,) bool: the valid cells of the map span less than FLAT_TOL * tau (no information in it).
 
-    A flat map has E ~ 1 at every valid cell, so a coarse probe (every `_FLAT_PROBE_STRIDE`-th
-    row and column) rules out almost every textured map for the cost of a few small ops; only the
-    maps that pass it are checked exactly, on C.
+    A flat map has C within 1e-3 tau of cmax at every valid cell (E >= 1 - 1e-3), so a coarse probe
+    (every `_FLAT_PROBE_STRIDE`-th row and column) rules out almost every textured map for the cost
+    of a few small ops; only the maps that pass it are checked exactly.
     """
     N = C.shape[0]
     s = _FLAT_PROBE_STRIDE
-    probe = E.detach()[:, ::s, ::s]
+    probe = C.detach()[:, ::s, ::s]
     if valid is not None:
-        probe = probe.masked_fill(~valid[:, ::s, ::s], 1.0)
-    maybe = probe.reshape(N, -1).amin(1) >= 1.0 - 1e-3
+        probe = torch.where(valid[:, ::s, ::s], probe, cmax[:, None, None])
+    maybe = (cmax - probe.reshape(N, -1).amin(1)) <= 1e-3 * tau
     flat = torch.zeros_like(maybe)
     if bool(maybe.any()):
         rows = maybe.nonzero()[:, 0]

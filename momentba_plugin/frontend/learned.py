@@ -16,7 +16,7 @@ import yaml
 
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.correlation import correlate_windows, sample_descriptors
-from momentba_plugin.frontend.network import STRIDE, DescriptorNet, NetworkConfig
+from momentba_plugin.frontend.network import STRIDE, DescriptorNet, NetworkConfig, bf16_is_fast
 from momentba_plugin.frontend.pyramid import build_pyramid
 from momentba_plugin.frontend.windows import PaddedMap
 
@@ -66,15 +66,17 @@ class LearnedSimilarity:
     name = "learned"
     default_min_score = 0.5  #: minimum descriptor cosine at the peak
 
-    def __init__(self, weights=None):
+    def __init__(self, weights=None, bf16: bool | None = None):
         net, self.meta = load_network(weights)
         self.net = net.to(memory_format=torch.channels_last)  # what DescriptorNet.infer runs fastest with
         self.default_tau = float(self.meta["tau"])
+        #: bfloat16 convolutions in DescriptorNet.infer (None: where the CPU runs them faster, `bf16_is_fast`)
+        self.bf16 = bf16_is_fast() if bf16 is None else bool(bf16)
 
     def prepare(self, grey, levels: int):
         out = []
         for i, img in enumerate(build_pyramid(grey, levels)):
-            logits, desc = self.net.infer(img)
+            logits, desc = self.net.infer(img, bf16=self.bf16)
             s = torch.sigmoid(torch.from_numpy(logits)).numpy() if i == 0 else np.zeros((0, 0), np.float32)
             out.append(LearnedLevel(desc, tuple(logits.shape), img.shape, s))
         return out

@@ -61,14 +61,19 @@ class DescriptorNet(nn.Module):
         return self.score_head(feat), self.desc_head(feat)
 
     @torch.inference_mode()
-    def infer(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def infer(self, image: np.ndarray, bf16: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """`forward` of one (H, W) float32 image for CPU inference: (score logits (h, w), unit-length
         descriptors (h*w, D), cell (j, i) in row j*w + i), the same values as forward + normalisation
         up to float rounding (see the tests) and about 15% cheaper, as it runs channels-last (call
         `.to(memory_format=torch.channels_last)` on the module first, else it is slower), does the
         one-channel first layer as OpenCV 3x3 filters (torch's convolution is slow with one input
         channel), the 1x1 fuse layer as two matrix products on the half-resolution and upsampled
-        features (no concatenation) and both heads as one product, giving the descriptor rows directly."""
+        features (no concatenation) and both heads as one product, giving the descriptor rows directly.
+
+        bf16: run the 3x3 convolutions at 1/2 and 1/4 resolution in bfloat16 (CPU autocast; oneDNN
+        accumulates in float32), the fuse layer and the heads in float32. About 2x faster for those
+        layers where the CPU has AMX (`bf16_is_fast`), slower where it has not; features differ from
+        float32 by about 0.2% (relative norm), tracking accuracy see README "Front-end"."""
         x = _normalise(torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32))[None, None])[0, 0].numpy()
         conv = self.full[0]
         first = np.empty((conv.out_channels,) + x.shape, np.float32)
@@ -76,8 +81,10 @@ class DescriptorNet(nn.Module):
             cv2.filter2D(x, -1, conv.weight[k, 0].numpy(), dst=first[k], borderType=cv2.BORDER_CONSTANT,
                          delta=float(conv.bias[k]))
         hwc = torch.from_numpy(cv2.merge(list(first))).relu_().reshape(*x.shape, -1)  # (H, W, c1)
-        half = self.down2(hwc.permute(2, 0, 1)[None])  # an NCHW view of channels-last memory
-        quarter = self.down4(half)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            half = self.down2(hwc.permute(2, 0, 1)[None])  # an NCHW view of channels-last memory
+            quarter = self.down4(half)
+        half, quarter = half.float(), quarter.float()  # no copy in float32
         up = F.interpolate(quarter, size=half.shape[-2:], mode="bilinear", align_corners=False)
         h, w = half.shape[-2:]
         rows = lambda t: t[0].permute(1, 2, 0).reshape(h * w, -1)  # channels-last -> (h*w, C) view
@@ -90,6 +97,16 @@ class DescriptorNet(nn.Module):
         desc = out[:, 1:]
         desc = desc / torch.linalg.vector_norm(desc, dim=1, keepdim=True).clamp_min(1e-12)
         return out[:, 0].reshape(h, w).numpy(), desc.numpy()
+
+
+def bf16_is_fast() -> bool:
+    """True where bfloat16 convolutions beat float32 on this CPU: oneDNN with AMX tiles (measured on
+    a Xeon with AMX-BF16: 1/2- and 1/4-resolution layers 10.7 -> 5.1 ms at 640x480, one thread).
+    Without AMX (AVX-512-BF16 only, or older CPUs) bf16 is emulated or converted and not faster."""
+    try:
+        return bool(torch.backends.mkldnn.is_available() and torch.cpu._is_amx_tile_supported())
+    except (AttributeError, RuntimeError):  # a torch without the (private) probe: stay in float32
+        return False
 
 
 def _normalise(images: torch.Tensor) -> torch.Tensor:
