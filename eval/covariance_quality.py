@@ -3,8 +3,8 @@
     .venv/bin/python eval/covariance_quality.py [--trackers ncc learned] [--population valid]
                                                 [--calibration ncc.yaml ...] [--frames 6] [--json OUT]
 
-Per tracker (`SimilarityTracker(kind)` with its shipped settings: detector, coarse-to-fine search,
-validity gates, covariance eigenvalues clamped to [0.25, 100] px^2):
+Per tracker (`SimilarityTracker(kind)` with its shipped settings, or a --calibration YAML's options:
+detector, coarse-to-fine search, validity gates, covariance eigenvalues clamped to [0.25, 100] px^2):
 1. Samples on TRAINING synthetic scenes (room, corridor; seed 1): the tracker's keypoints of frame
    i tracked into frame i+1 (zero-motion prediction), truth from depth + poses
    (`momentba calibrate`'s `sequence_samples`). tau is fitted there (mean NEES = 2) over both
@@ -139,20 +139,18 @@ def fit_models(train: Samples, tracker, population_name: str, tau: float | None)
     return models, fits
 
 
-def calibration_taus(paths) -> dict:
-    """{tracker kind: tau} from `momentba calibrate` YAML files (VO configs)."""
+def calibration_options(paths) -> dict:
+    """{tracker kind: tracker options (tau, sigma_w, eig_min, eig_max)} from `momentba calibrate` YAMLs (VO configs)."""
     from momentba_plugin.vo.config import load_config
 
-    out = {}
-    for path in paths or ():
-        fe = load_config(path).frontend
-        out[fe.kind] = float(fe.options["tau"])
-    return out
+    return {cfg.frontend.kind: dict(cfg.frontend.options) for cfg in (load_config(p) for p in paths or ())}
 
 
-def evaluate_tracker(kind: str, args, given_tau) -> dict:
-    tracker = SimilarityTracker(kind, num_features=args.features)
-    shipped_tau = tracker.tau
+def evaluate_tracker(kind: str, args, options: dict) -> dict:
+    """The report's numbers for one tracker kind; options: its tracker options (a calibration's, or none)."""
+    tracker = SimilarityTracker(kind, num_features=args.features, **options)
+    shipped_tau = tracker.tau  # the kind's shipped tau, or the calibration's when options give one
+    given_tau = shipped_tau if "tau" in options else None
     train = synthetic_samples(tracker, TRAIN, args.frames)
     with torch.inference_mode():
         train_peaks = locate_peaks(train.response, train.valid)
@@ -175,7 +173,7 @@ def evaluate_tracker(kind: str, args, given_tau) -> dict:
         keep = population(s, match_errors(s, peaks), "valid", INLIER_PX)
         results[name] = {k: quality(s, models[k], peaks, keep) for k in KINDS}
         tau_rows[name] = {f"{label} {t:.4g}": quality(s, replace(tracker.covariance, tau=t), peaks, keep)["in95"]
-                          for label, t in (("shipped", shipped_tau), ("fit on valid", taus["valid"]),
+                          for label, t in (("tracker's" if given_tau else "shipped", shipped_tau), ("fit on valid", taus["valid"]),
                                            ("fit on inliers", taus["inliers"]))}
         gross[name] = gross_errors(s, models["anisotropic"], peaks)
     return {"shipped_tau": shipped_tau, "tau_by_population": taus, "fitted": fits, "tau_source":
@@ -209,7 +207,7 @@ def print_tables(report: dict) -> None:
                     for kind, name, per in per_dataset(report) for r in [per["anisotropic"]]])
     for kind, rep in report.items():
         choice = rep["tau_choice_in95"]
-        markdown_table(f"{kind}: inside the 95% ellipse at the shipped tau and at tau fitted on the training scenes "
+        markdown_table(f"{kind}: inside the 95% ellipse at the tracker's tau and at tau fitted on the training scenes "
                        "over each population", ["data", *next(iter(choice.values()))],
                        [(name, *(f"{v:.3f}" for v in row.values())) for name, row in choice.items()])
     markdown_table("Kinds (parameters fitted on the training scenes): inside the 95% ellipse / DAC Spearman",
@@ -248,11 +246,11 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="also write the numbers here")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    given = calibration_taus(args.calibration)
+    given = calibration_options(args.calibration)
     report = {}
     for kind in args.trackers:
-        report[kind] = evaluate_tracker(kind, args, given.get(kind))
-        print(f"{kind}: shipped tau {report[kind]['shipped_tau']:.4g}; fitted {json.dumps(report[kind]['fitted'])} "
+        report[kind] = evaluate_tracker(kind, args, given.get(kind, {}))
+        print(f"{kind}: tracker's tau {report[kind]['shipped_tau']:.4g}; fitted {json.dumps(report[kind]['fitted'])} "
               f"({report[kind]['tau_source']}); tau by population {json.dumps(report[kind]['tau_by_population'])}; "
               f"eigenvalues clamped to [{report[kind]['eig_min']:g}, {report[kind]['eig_max']:g}] px^2", flush=True)
     print()
