@@ -15,12 +15,16 @@ populations:
 Why valid: the tracker's output is what the BA receives, gates included, and the fraction inside
 the 95% ellipse is judged on it. With the tracker's eigenvalue floor (eig_min 0.25 px^2) the inlier
 NEES cannot reach 2 on synthetic scenes: their errors are far below 0.5 px (NCC median 0.12 px),
-so even tau -> 0 leaves the mean inlier NEES at 0.26 (ncc) / 1.5 (learned) and the fit stops at
-the grid's lower end; fitted on 'valid', tau gave 0.963 (ncc) / 0.952 (learned) inside the 95%
-ellipse on held-out synthetic scenes against 0.880 / 0.918 for the inlier fit
-(eval/covariance_quality.py). The mean over 'valid' is set in good part by the few gross errors
+so even tau = 1e-3 leaves the mean inlier NEES at 0.26 (ncc) / 1.5 (learned) and the fit stops at
+the grid's lower end (the command says so). Fitted on 'valid', tau gave 0.963 (ncc) / 0.952
+(learned) inside the 95% ellipse on held-out synthetic scenes, against 0.880 / 0.918 for the inlier
+fit (eval/covariance_quality.py). The mean over 'valid' is set in good part by the few gross errors
 the gates let through, so the inliers come out under-confident (coverage ~0.99); the report gives
 both populations at the fitted tau.
+
+The samples are collected with the tracker at its default tau; its gates depend a little on tau
+(a map flagged uninformative is not valid), so the valid population at the fitted tau differs by a
+few percent (learned on room + corridor: 2499 valid tracks at 0.0126, 2629 at 0.0076).
 
 Writes `--out` (tau.yaml) as a VO config, usable as `momentba run SEQ --config tau.yaml` (no other
 `--frontend`) or `SimilarityTracker(cfg.frontend.kind, covariance=cfg.frontend.covariance,
@@ -202,8 +206,9 @@ def run(args) -> int:
                    f"'{args.population}' tracks of {', '.join(args.sequences)}; report: {report_path(out).name}\n"
                    + yaml.safe_dump(config, sort_keys=False))
     report_path(out).write_text(yaml.safe_dump(report, sort_keys=False))
+    target = "mean NEES 2" if fit.bracketed else f"mean NEES 2 NOT reached (closest: {fit.summary['nees_mean']:.3g})"
     print(f"tau = {fit.tau:.5g} ({args.tracker}, {args.covariance}, sigma_w {base.sigma_w:g} px, eigenvalues "
-          f"[{base.eig_min:g}, {base.eig_max:g}] px^2), mean NEES 2 over the '{args.population}' tracks")
+          f"[{base.eig_min:g}, {base.eig_max:g}] px^2), {target} over the '{args.population}' tracks")
     for name, s in populations.items():
         print(f"  {name:<8} n {s['n']:>6}: mean NEES {s['nees_mean']:.3f}, median {s['nees_median']:.3f}, inside the "
               f"95% ellipse {s['fraction_in_95']:.3f} (tau fitted on them: {s['tau_fitted_on_it']:.5g})")
