@@ -1,12 +1,14 @@
 """Speed of the covariance step (and of the NCC response maps that feed it), float32, CPU.
 
-    .venv/bin/python benchmarks/bench_covariance.py [--threads 2] [--repeats 7] [--breakdown] [--profile]
+    .venv/bin/python benchmarks/bench_covariance.py [--threads 2] [--repeats 7] [--keep-heap] [--breakdown] [--profile]
 
 Prints the machine load (`os.getloadavg`) and a markdown table: per call the best of `repeats`
 timings (each the mean of a few calls) and the median, and covariances per second; two kinds of
 41x41 maps: smooth synthetic peaks (values >= -0.4) and NCC maps of a white-noise image pair (values
 down to -1, so exp(C/tau) reaches the subnormal range without the logit floor). --breakdown times
-each stage of the full step on its own (N = 1000), to show where the time goes. Target (issue 4):
+each stage of the full step on its own (N = 1000), to show where the time goes. --keep-heap applies
+what SimilarityTracker.track does once per process (`frontend.memory.keep_freed_memory`: freed
+blocks stay in the heap, so new buffers do not page-fault), to time the step as the tracker runs it. Target (issue 4):
 >= 1e6 covariances/s for 41x41 maps (1000 in <= 1 ms).
 """
 from __future__ import annotations
@@ -106,8 +108,13 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--breakdown", action="store_true", help="time each stage of the full step, N = 1000 NCC maps")
     ap.add_argument("--profile", action="store_true", help="torch profiler table of the full step, N = 1000")
+    ap.add_argument("--keep-heap", action="store_true", help="keep freed memory in the heap, as the tracker does")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.keep_heap:
+        from momentba_plugin.frontend.memory import keep_freed_memory
+
+        keep_freed_memory()
     rows = []
     with torch.inference_mode():
         for n in (1000, 10000):
@@ -128,7 +135,8 @@ def main(argv=None) -> int:
         rows.append(("ncc_response_maps (9x9 patch, 41x41 map, 640x480)", 1000, *t))
 
     load = os.getloadavg()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float32, inference mode; "
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float32, inference mode, "
+          f"heap kept: {args.keep_heap}; "
           f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} cores\n")
     print("| step | N | best (ms) | median (ms) | per match, best (us) | matches / s, best |")
     print("| --- | ---: | ---: | ---: | ---: | ---: |")
