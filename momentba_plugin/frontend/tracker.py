@@ -46,8 +46,11 @@ KINDS = ("learned", "ncc")
 #: TartanAir hospital clip: none 175/189 frames tracked, 1e-5 180/189, 3e-5 189/189. ncc: off, as
 #: its fill-in (3e-5) lost the tiny synthetic clip of tests/test_eval_cli.py (TartanAir: 184 -> 187/189).
 DEFAULT_FILL_TEXTURE = {"learned": 3e-5, "ncc": math.inf}
-#: TrackerOptions.min_peak_ratio per kind (1: off). See that option's docstring for how it was chosen.
-DEFAULT_PEAK_RATIO = {"learned": 2.0, "ncc": 1.0}
+#: TrackerOptions.min_peak_ratio per kind (1: off). learned 1.5: the smallest ratio of the sweep in
+#: `eval/tracking_accuracy.py --analyse` that lifts the fraction of valid tracks within 3 px on the
+#: synthetic pairs to LK's (0.92 -> 0.96, 680 -> 579 tracks/pair); 2 gave 0.97 but kept so few tracks
+#: that the learned VO needed 32 frames to initialise on TartanAir P000 (189/189 tracked at 1.5).
+DEFAULT_PEAK_RATIO = {"learned": 1.5, "ncc": 1.0}
 
 
 @dataclass(frozen=True)
