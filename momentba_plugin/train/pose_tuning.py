@@ -61,8 +61,9 @@ class PoseTuningConfig:
 
     steps: int = 150
     seed: int = 0
-    scenes: tuple = ("room", "corridor", "hospital")
+    scenes: tuple = ("room", "corridor", "hospital", "boxes", "street")
     held_out: tuple = ("office", "warehouse")
+    sequences: int = 2
     frames: int = 30
     gap: int = 6
     points: int = 200
@@ -81,7 +82,7 @@ class PoseTuningConfig:
         self.scenes, self.held_out = tuple(self.scenes), tuple(self.held_out)
         if self.frames < 2 * self.gap + 1:
             raise ConfigError(f"pose tuning: frames ({self.frames}) must be >= 2 * gap + 1 ({2 * self.gap + 1})")
-        for name in ("steps", "points", "radius", "gap", "eval_triplets", "log_every"):
+        for name in ("steps", "points", "radius", "gap", "eval_triplets", "log_every", "sequences"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"pose tuning: {name} must be >= 1, got {getattr(self, name)!r}")
 
@@ -237,7 +238,7 @@ def tune(net, tau: float, cfg: PoseTuningConfig, out_dir, *, progress=True):
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    train_set = render_triplets(cfg.scenes, cfg, cfg.seed)
+    train_set = [t for k in range(cfg.sequences) for t in render_triplets(cfg.scenes, cfg, cfg.seed + k)]
     held_out = render_triplets(cfg.held_out, cfg, cfg.seed + 1000)
     held_out = held_out[:: max(1, len(held_out) // cfg.eval_triplets)][: cfg.eval_triplets]  # spread over scenes
     if not train_set or not held_out:
