@@ -14,9 +14,10 @@ Evaluation, in passes over the (N, H, W) maps (besides the argmax of the peak st
   4. every moment from two batched products: the window is separable, G = g_x(x) g_y(y), so
      M_ab = sum_y g_y dy^a (sum_x E g_x dx^b)  (a, b in 0..2), contracted over rows first
      (B_y (N, 3, H) @ E, then @ B_x^T), the cheaper order for MKL on CPU.
-Without autograd (and when neither E's entropy nor P is asked for) passes 1-4 run on blocks of
-`CHUNK_CELLS` cells (about 100 41x41 maps, 0.7 MB) in one reused buffer, so passes 2-4 read the
-L2 cache instead of memory (1000 maps: 2.4 -> see README "Covariances"). Each g is normalised to 1
+Without autograd (and when neither the entropy nor P is asked for) passes 1-4 run on blocks of
+`CHUNK_CELLS` cells (77 41x41 maps, 0.5 MB in float32) in one reused buffer, so passes 2-4 read the
+L2 cache instead of memory (1000 NCC maps, one thread: 3.12 -> 2.95 ms for the whole step, README
+"Covariances"; a modest gain, as the passes are not only memory-bound). Each g is normalised to 1
 at the grid point nearest mu (exact, it cancels) so a mu outside the map does not underflow. Rare
 maps (NaN, empty, possibly flat) are handled on the side, never in the main passes.
 """
@@ -40,7 +41,7 @@ FLAT_TOL = 1e-6
 _FLOOR_MARGIN = 18.0
 #: sampling stride (cells) of the cheap test that picks the maps which may be flat
 _FLAT_PROBE_STRIDE = 8
-#: cells per block of the cache-blocked passes (float32: 0.7 MB; the block and its source fit a 2 MB L2)
+#: cells per block of the cache-blocked passes (float32: 0.5 MB; the block and its source fit a 2 MB L2)
 CHUNK_CELLS = 1 << 17
 #: CovFlag bit of each column of the flag matrix in `window_moments`
 _FLAG_BITS = torch.tensor([CovFlag.FLAT, CovFlag.NAN, CovFlag.EMPTY, CovFlag.UNDERFLOW, CovFlag.CLAMPED_MAX], dtype=torch.int32)

@@ -72,8 +72,8 @@ class DescriptorNet(nn.Module):
 
         bf16: run the 3x3 convolutions at 1/2 and 1/4 resolution in bfloat16 (CPU autocast; oneDNN
         accumulates in float32), the fuse layer and the heads in float32. About 2x faster for those
-        layers where the CPU has AMX (`bf16_is_fast`), slower where it has not; features differ from
-        float32 by about 0.2% (relative norm), tracking accuracy see README "Front-end"."""
+        layers where the CPU has AMX (`bf16_is_fast`); features differ from float32 by about 0.2%
+        (relative norm), unit descriptors by a cosine above 0.9999; tracking accuracy in README "Front-end"."""
         x = _normalise(torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32))[None, None])[0, 0].numpy()
         conv = self.full[0]
         first = np.empty((conv.out_channels,) + x.shape, np.float32)
@@ -101,8 +101,8 @@ class DescriptorNet(nn.Module):
 
 def bf16_is_fast() -> bool:
     """True where bfloat16 convolutions beat float32 on this CPU: oneDNN with AMX tiles (measured on
-    a Xeon with AMX-BF16: 1/2- and 1/4-resolution layers 10.7 -> 5.1 ms at 640x480, one thread).
-    Without AMX (AVX-512-BF16 only, or older CPUs) bf16 is emulated or converted and not faster."""
+    a Xeon with AMX-BF16: the 1/2- and 1/4-resolution layers 12.6 -> 6.4 ms at 640x480, one thread).
+    Without AMX oneDNN has no bf16 matrix unit to use, so float32 stays (not measured on such a CPU)."""
     try:
         return bool(torch.backends.mkldnn.is_available() and torch.cpu._is_amx_tile_supported())
     except (AttributeError, RuntimeError):  # a torch without the (private) probe: stay in float32
