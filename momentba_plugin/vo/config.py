@@ -13,6 +13,15 @@ from momentba_plugin.errors import ConfigError
 
 FRONTENDS = ("learned", "ncc", "orb")
 COVARIANCES = ("anisotropic", "isotropic", "constant", "structure")
+CALIBRATION_KEYS = ("magnitude_exponent", "anisotropy_exponent", "reference_px2")
+#: per similarity-tracker kind, fitted on synthetic VO matches (hospital, room, corridor, seed 0,
+#: 60 frames, 300 features) with `python eval/vo_diagnostics.py ... --fit`: exponents that make the
+#: median NEES equal across bins of covariance size and axis ratio; reference = the median size
+#: (px²), so an ordinary match weighs as much as with constant 1 px² weights
+CALIBRATION = {
+    "learned": {"magnitude_exponent": 0.30, "anisotropy_exponent": 1.00, "reference_px2": 0.44},
+    "ncc": {"magnitude_exponent": 1.0, "anisotropy_exponent": 1.0, "reference_px2": 1.0},
+}
 
 
 @dataclass
@@ -25,6 +34,18 @@ class FrontendConfig:
     #: new features closer than this (px) to a live track are not added at a keyframe
     min_distance_px: float = 10.0
     options: dict = field(default_factory=dict)
+    #: moment-covariance calibration for the anisotropic and isotropic modes
+    #: (`measurements.calibrated_covariance`): keys magnitude_exponent, anisotropy_exponent,
+    #: reference_px2; keys left out take the kind's fitted value (CALIBRATION); all three 1: off
+    calibration: dict = field(default_factory=dict)
+
+    def calibration_parameters(self) -> tuple | None:
+        """(magnitude_exponent, anisotropy_exponent, reference_px2) applied to this front-end's
+        covariances, or None where they are used as the tracker gives them (constant, structure, orb)."""
+        if self.covariance not in ("anisotropic", "isotropic") or self.kind not in CALIBRATION:
+            return None
+        values = {**CALIBRATION[self.kind], **self.calibration}
+        return tuple(float(values[k]) for k in CALIBRATION_KEYS)
 
 
 @dataclass
@@ -131,6 +152,15 @@ def validate(cfg: VOConfig, source: str) -> None:
     if fe.covariance not in COVARIANCES:
         raise ConfigError(f"{source}: frontend.covariance must be one of {', '.join(COVARIANCES)}, "
                           f"got {fe.covariance!r}")
+    unknown = sorted(set(fe.calibration) - set(CALIBRATION_KEYS))
+    if unknown:
+        raise ConfigError(f"{source}: unknown key(s) frontend.calibration.{', '.join(unknown)}; known: "
+                          f"{', '.join(CALIBRATION_KEYS)}")
+    for key, value in fe.calibration.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0 or \
+                (key == "reference_px2" and not value > 0):
+            raise ConfigError(f"{source}: frontend.calibration.{key} must be a number "
+                              f"{'> 0' if key == 'reference_px2' else '>= 0'}, got {value!r}")
     if cfg.tracking.match_against not in ("keyframe", "previous"):
         raise ConfigError(f"{source}: tracking.match_against must be 'keyframe' or 'previous', "
                           f"got {cfg.tracking.match_against!r}")

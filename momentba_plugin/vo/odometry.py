@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import defaultdict, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Optional
 
 import cv2
@@ -101,6 +101,11 @@ class VisualOdometry:
             fe = self.config.frontend
             tracker = make_frontend(fe.kind, fe.num_features, fe.covariance, **fe.options)
         self.tracker = tracker
+        #: covariance calibration (FrontendConfig.calibration) of a similarity tracker's moments, for
+        #: the tracker's own kind and covariance mode (None for other front-ends and modes)
+        kind, mode = getattr(tracker, "kind", None), getattr(getattr(tracker, "covariance", None), "kind", None)
+        self._calibration = (replace(self.config.frontend, kind=kind, covariance=mode).calibration_parameters()
+                             if kind in ("learned", "ncc") else None)
         self.state = INITIALISING
         self.map = Map(self.config.mapping.max_keyframes)
         self.tracks = Tracks()
@@ -238,7 +243,7 @@ class VisualOdometry:
         else:
             ref_image, ref_uv_d = self._ref_image, tr.ref_uv_d
         tf = track_into(self.tracker, ref_image, cur.image, ref_uv_d, predicted, self.camera,
-                        self.config.tracking.border_px)
+                        self.config.tracking.border_px, self._calibration)
         self.timings["track"] += time.perf_counter() - t0
         return tf, idx, has_point
 

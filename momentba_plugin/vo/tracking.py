@@ -14,7 +14,7 @@ import numpy as np
 from momentba_plugin.ba.pose_only import solve_pose
 from momentba_plugin.errors import SolverError
 from momentba_plugin.vo import triangulation as tri
-from momentba_plugin.vo.measurements import to_undistorted
+from momentba_plugin.vo.measurements import calibrated_covariance, to_undistorted
 
 
 @dataclass
@@ -52,8 +52,11 @@ def search_centres(camera, T_pred, T_last, uv_d, uv, xyz, has_point, median_dept
     return np.where(valid[:, None] & np.isfinite(pred), pred, uv_d)
 
 
-def track_into(tracker, ref_image, cur_image, uv_d, predicted, camera, border: float) -> TrackedFrame:
-    """Run the tracker on the live tracks and convert its output to undistorted measurements."""
+def track_into(tracker, ref_image, cur_image, uv_d, predicted, camera, border: float,
+               calibration: tuple | None = None) -> TrackedFrame:
+    """Run the tracker on the live tracks and convert its output to undistorted measurements;
+    `calibration`: (magnitude_exponent, anisotropy_exponent, reference_px2) of
+    `calibrated_covariance`, applied in the tracker's image (None: covariances as given)."""
     n = len(uv_d)
     if n == 0:
         empty = np.zeros((0, 2))
@@ -63,7 +66,10 @@ def track_into(tracker, ref_image, cur_image, uv_d, predicted, camera, border: f
     ok = np.asarray(res.valid, bool) & np.isfinite(kps).all(axis=1)
     kps = np.where(ok[:, None], kps, 0.0)
     ok &= camera.in_image(kps, border)
-    uv, cov, info, good = to_undistorted(camera, kps, np.where(ok[:, None, None], res.cov, np.eye(2)))
+    cov_d = np.where(ok[:, None, None], res.cov, np.eye(2))
+    if calibration is not None:
+        cov_d = calibrated_covariance(cov_d, *calibration)
+    uv, cov, info, good = to_undistorted(camera, kps, cov_d)
     return TrackedFrame(kps, uv, cov, info, ok & good)
 
 
