@@ -15,16 +15,16 @@ populations:
 Why valid: the tracker's output is what the BA receives, gates included, and the fraction inside
 the 95% ellipse is judged on it. With the tracker's eigenvalue floor (eig_min 0.25 px^2) the inlier
 NEES cannot reach 2 on synthetic scenes: their errors are far below 0.5 px (NCC median 0.12 px),
-so even tau = 1e-3 leaves the mean inlier NEES at 0.26 (ncc) / 1.5 (learned) and the fit stops at
-the grid's lower end (the command says so). Fitted on 'valid', tau gave 0.963 (ncc) / 0.952
-(learned) inside the 95% ellipse on held-out synthetic scenes, against 0.880 / 0.918 for the inlier
+so even tau = 1e-3 leaves the mean inlier NEES at 0.26 (ncc) / 1.9 (learned) and the fit stops at
+the grid's lower end (the command says so). Fitted on 'valid', tau gave 0.963 (ncc) / 0.954
+(learned) inside the 95% ellipse on held-out synthetic scenes, against 0.880 / 0.887 for the inlier
 fit (eval/covariance_quality.py). The mean over 'valid' is set in good part by the few gross errors
 the gates let through, so the inliers come out under-confident (coverage ~0.99); the report gives
 both populations at the fitted tau.
 
 The samples are collected with the tracker at its default tau; its gates depend a little on tau
 (a map flagged uninformative is not valid), so the valid population at the fitted tau differs by a
-few percent (learned on room + corridor: 2499 valid tracks at 0.0126, 2629 at 0.0076).
+few percent (learned, previous weights, room + corridor: 2499 valid tracks at tau 0.0126, 2629 at 0.0076).
 
 Writes `--out` (tau.yaml) as a VO config, usable as `momentba run SEQ --config tau.yaml` (no other
 `--frontend`) or `SimilarityTracker(cfg.frontend.kind, covariance=cfg.frontend.covariance,
