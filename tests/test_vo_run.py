@@ -46,12 +46,15 @@ def test_short_run_tracks_every_frame_with_small_error():
 
 def test_anisotropic_information_beats_constant_weights():
     # strongly anisotropic noise (eigenvalues 0.01..2 px^2): weighting by the true covariance must
-    # reduce the rotation error clearly on every seed
+    # reduce the rotation error clearly on every seed. The oracle's covariances are exact, so the
+    # initial BA uses them without the floor meant for a tracker's approximate ones (with it: 0.088
+    # vs 0.090 deg/frame on seed 0)
+    exact = {**CFG, "initializer": {"ba_min_variance_px2": 0.0}}
     for seed in (0, 1):
         errs = {}
         for cov in ("anisotropic", "constant"):
             world = GeometricWorld(90, seed=seed, eig_small=0.01, eig_large=2.0)
-            seq, vo = run_vo(world, cov)
+            seq, vo = run_vo(world, cov, exact)
             _, T, idx = vo.trajectory
             assert len(idx) == 90
             errs[cov] = rpe(seq.groundtruth[idx], T)["r_rel"]["mean"]

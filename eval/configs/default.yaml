@@ -6,6 +6,7 @@ frontend:
   num_features: 1000
   min_distance_px: 10.0
   options: {}
+  calibration: {}          # moment-covariance calibration; {} = the kind's fitted values (vo/config.py CALIBRATION)
 initializer:
   min_matches: 60
   ransac_iterations: 200
@@ -18,6 +19,7 @@ initializer:
   min_triangulated: 50
   min_good_fraction: 0.75
   min_variance_px2: 1.0
+  ba_min_variance_px2: 1.0
   max_frames: 40
   min_track_fraction: 0.1
 tracking:

@@ -68,6 +68,10 @@ class InitializerConfig:
     min_good_fraction: float = 0.75
     #: px² added (times I) to the match covariances in the two-view checks (0: the tracker's own)
     min_variance_px2: float = 1.0
+    #: px² added (times I) to the match covariances in the initial two-view BA: a tracker's
+    #: approximate covariances tipped that low-parallax BA into the rotation/translation ambiguity
+    #: (odometry._build_map); 0 for covariances known to be exact (the simulation's oracle)
+    ba_min_variance_px2: float = 1.0
     #: the reference frame is replaced when this many frames passed without success ...
     max_frames: int = 40
     #: ... or when fewer than this fraction of its features (or than min_matches) are still tracked

@@ -346,8 +346,14 @@ class VisualOdometry:
         pids = m.points.add(X, kf1.id, d)
         kf0.point_id[rows[good]] = pids
         kf1.point_id[np.flatnonzero(good)] = pids
-        # initial BA: both keyframes and all points, the reference fixed; the scale is reset after
-        kpos, krows, pid, uv, info = m.observations([kf0, kf1])
+        # initial BA: both keyframes and all points, the reference fixed; the scale is reset after.
+        # Weights: the covariances + initializer.ba_min_variance_px2 I. With two views and ~1 deg of
+        # parallax, weights that are wrong in shape slide this BA into the rotation/translation
+        # ambiguity (TartanAir P000, learned, calibrated anisotropic: 0.88 deg rotation error after
+        # the two-view fit, 2.33 deg after a BA with the raw weights, 0.40 deg with the floor)
+        kpos, krows, pid, uv, _ = m.observations([kf0, kf1])
+        cov = np.concatenate([kf.cov[krows[kpos == k]] for k, kf in enumerate((kf0, kf1))])  # rows in kpos order
+        info = floored_information(cov, self.config.initializer.ba_min_variance_px2)
         res = solve_ba(np.stack([kf0.T_cw, kf1.T_cw]), m.points.xyz, kpos, pid, uv, info, self.K, fixed=(0,),
                        huber=cfg_m.huber, max_iters=20, reject_outliers=True, invalid_info="reject")
         bad = ~np.asarray(res.inliers, bool)
