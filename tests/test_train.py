@@ -6,7 +6,7 @@ import torch
 
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.image import to_grey_float32
-from momentba_plugin.train.descriptors import TrainConfig, _bilinear_target, make_batch, pair_source, train
+from momentba_plugin.train.descriptors import TrainConfig, bilinear_target, make_batch, pair_source, train
 from momentba_plugin.train.pairs import homography_pair, random_homography, apply_homography
 from momentba_plugin.train.procedural import procedural_image
 
@@ -175,9 +175,9 @@ def test_random_homography_maps_corners_consistently_with_cv2():
     np.testing.assert_allclose(apply_homography(H, pts), cv2.perspectiveTransform(pts[None], H)[0], atol=1e-9)
 
 
-def test_bilinear_target_is_a_distribution_centred_on_the_truth():
+def testbilinear_target_is_a_distribution_centred_on_the_truth():
     t = np.array([[3.25, 4.5], [0.0, 0.0], [9.9, 1.1]])
-    tg = _bilinear_target(t, 11)
+    tg = bilinear_target(t, 11)
     np.testing.assert_allclose(tg.sum((1, 2)), 1.0, atol=1e-6)
     ys, xs = np.mgrid[0:11, 0:11]
     np.testing.assert_allclose(np.c_[(tg * xs).sum((1, 2)), (tg * ys).sum((1, 2))], t, atol=1e-5)

@@ -64,3 +64,28 @@ def test_config_is_checked():
         PoseTuningConfig(frames=5, gap=3)
     with pytest.raises(ConfigError, match="unknown keys"):
         PoseTuningConfig.from_dict({"stpes": 3})
+
+
+def test_cli_pose_short_writes_loadable_weights(tmp_path):
+    """`momentba train pose --short`: fine-tuned weights that the tracker loads, tau recalibrated,
+    the held-out pose error before and after recorded, the log written."""
+    import yaml
+
+    from momentba_plugin.cli import main
+    from momentba_plugin.frontend import SimilarityTracker
+
+    assert main(["train", "pose", "--out", str(tmp_path), "--short", "--quiet"]) == 0
+    meta = yaml.safe_load((tmp_path / "descriptor_net.yaml").read_text())
+    tuning = meta["pose_tuning"]
+    assert tuning["held_out_before"]["triplets"] == tuning["held_out_after"]["triplets"] == 1
+    assert 0 < meta["tau"] < 1
+    assert (tmp_path / "pose_tuning_log.txt").read_text().count("\n") >= 6  # header + 3 steps + after
+    tracker = SimilarityTracker("learned", num_features=50, weights=str(tmp_path))
+    assert tracker.tau == meta["tau"]
+
+
+def test_cli_pose_rejects_resume_and_bad_weights(tmp_path):
+    from momentba_plugin.cli import main
+
+    assert main(["train", "pose", "--out", str(tmp_path), "--resume", "--quiet"]) == 2
+    assert main(["train", "pose", "--out", str(tmp_path), "--weights", str(tmp_path / "none"), "--quiet"]) == 2

@@ -204,7 +204,7 @@ def batch_loss(model: Trainee, cfg: TrainConfig, pairs, offsets):
     resp = correlate(desc_flat, ref, win)  # (N, S, S)
     tau = model.log_tau.exp()
     logits = (resp / tau).masked_fill(torch.from_numpy(~win.valid), float("-inf")).flatten(1)
-    target = torch.from_numpy(_bilinear_target(pb - win.origin + cfg.radius, 2 * cfg.radius + 1)).flatten(1)
+    target = torch.from_numpy(bilinear_target(pb - win.origin + cfg.radius, 2 * cfg.radius + 1)).flatten(1)
     ce = -(target * torch.log_softmax(logits, dim=1).clamp_min(-1e4)).sum(1).mean()
     size = 2 * cfg.radius + 1
     best = logits.argmax(1).numpy()
@@ -237,7 +237,7 @@ def moment_nll(logits, valid, truth, inlier, cfg: TrainConfig) -> torch.Tensor:
     return (maha + torch.logdet(Sigma)).mean()
 
 
-def _bilinear_target(t, size):
+def bilinear_target(t, size):
     """(N, size, size) float32 target: the true sub-pixel position t (N, 2) spread on its 4 cells."""
     n = len(t)
     out = np.zeros((n, size, size), np.float32)

@@ -43,7 +43,7 @@ from momentba_plugin.frontend.network import STRIDE
 from momentba_plugin.geometry import lie_torch
 from momentba_plugin.geometry.correspondence import true_correspondences
 from momentba_plugin.geometry.lie import se3_exp, se3_inverse
-from momentba_plugin.train.descriptors import _bilinear_target as bilinear_target  # TODO public
+from momentba_plugin.train.descriptors import bilinear_target
 
 log = logging.getLogger(__name__)
 
