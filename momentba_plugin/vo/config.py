@@ -14,10 +14,13 @@ from momentba_plugin.errors import ConfigError
 FRONTENDS = ("learned", "ncc", "orb")
 COVARIANCES = ("anisotropic", "isotropic", "constant", "structure")
 CALIBRATION_KEYS = ("magnitude_exponent", "anisotropy_exponent", "reference_px2")
-#: per similarity-tracker kind, fitted on synthetic VO matches (hospital, room, corridor, seed 0,
-#: 60 frames, 300 features) with `python eval/vo_diagnostics.py ... --fit`: exponents that make the
-#: median NEES equal across bins of covariance size and axis ratio; reference = the median size
-#: (px²), so an ordinary match weighs as much as with constant 1 px² weights
+#: per similarity-tracker kind: learned fitted on synthetic VO matches (`python eval/vo_diagnostics.py
+#: synthetic:hospital:60:0 synthetic:room:60:0 synthetic:corridor:60:0 --frontend learned --features 300
+#: --fit`, weights 9a8d2da): exponents that make the median NEES equal across bins of covariance size and
+#: axis ratio (the moments' size overstates the error growth: raw median NEES fell from 0.6 to 0.01
+#: from the smallest to the largest size bin on TartanAir); reference = the median size (px²), so an
+#: ordinary match weighs as much as with constant 1 px² weights. ncc: off (the same fit gives 0.30,
+#: 0.30, 0.56 px², which raised TartanAir ncc anisotropic r_rel from 0.198 to 0.219 deg/frame)
 CALIBRATION = {
     "learned": {"magnitude_exponent": 0.30, "anisotropy_exponent": 1.00, "reference_px2": 0.44},
     "ncc": {"magnitude_exponent": 1.0, "anisotropy_exponent": 1.0, "reference_px2": 1.0},
