@@ -54,12 +54,22 @@ def main(argv=None) -> int:
                           f"t_rel {r['t_rel'] or float('nan'):.5f}", flush=True)
     (out / "results.json").write_text(json.dumps(results, indent=1, default=float))
 
+    # means over the (scene, seed, eig_min) cells that every mode scored, so the modes are compared
+    # on the same sequences (a mode that did not initialise on a sequence would drop it from its mean)
+    scored = {}
+    for r in results:
+        scored.setdefault((r["scene"], r["seed"], r["eig_min"]), []).append(r["r_rel"] is not None)
+    complete = {cell for cell, ok in scored.items() if len(ok) == len(args.modes) and all(ok)}
+
     def mean_of(key, **match):
-        vals = [r[key] for r in results if all(r[k] == v for k, v in match.items()) and r[key] is not None]
+        vals = [r[key] for r in results if all(r[k] == v for k, v in match.items())
+                and (r["scene"], r["seed"], r["eig_min"]) in complete]
         return float(np.mean(vals)) if vals else float("nan")
 
+    left_out = sorted(f"{c[0]} seed {c[1]} eig_min {c[2]:g}" for c in set(scored) - complete)
     print(f"\nmean over {len(args.scenes)} scenes x {len(args.seeds)} seeds, front-end {args.frontend}; "
-          "r_rel deg/frame (t_rel m/frame)\n")
+          "r_rel deg/frame (t_rel m/frame)" + (f"; left out (not scored in every mode): {', '.join(left_out)}"
+                                               if left_out else "") + "\n")
     print("| eig_min (px²) | " + " | ".join(args.modes) + " | aniso / constant r_rel |")
     print("|---" * (len(args.modes) + 2) + "|")
     for eig_min in args.eig_min:
