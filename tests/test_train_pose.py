@@ -84,8 +84,14 @@ def test_cli_pose_short_writes_loadable_weights(tmp_path):
     assert tracker.tau == meta["tau"]
 
 
-def test_cli_pose_rejects_resume_and_bad_weights(tmp_path):
+def test_cli_pose_rejects_resume_bad_weights_and_unknown_config_keys(tmp_path, capsys):
     from momentba_plugin.cli import main
 
     assert main(["train", "pose", "--out", str(tmp_path), "--resume", "--quiet"]) == 2
     assert main(["train", "pose", "--out", str(tmp_path), "--weights", str(tmp_path / "none"), "--quiet"]) == 2
+    bad = tmp_path / "tuning.yaml"
+    bad.write_text("stpes: 3\n")
+    capsys.readouterr()
+    assert main(["train", "pose", "--out", str(tmp_path), "--config", str(bad), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "stpes" in err

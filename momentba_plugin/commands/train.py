@@ -49,6 +49,11 @@ def run(args) -> int:
     return _run_descriptors(args, overrides)
 
 
+def _source(args) -> str:
+    """What a bad config key is reported against: the --config file, or the defaults + options."""
+    return f"--config {args.config}" if args.config else f"momentba train {args.what} options"
+
+
 def _progress(args) -> bool:
     import sys
 
@@ -64,7 +69,7 @@ def _run_descriptors(args, overrides) -> int:
     overrides["seed"] = args.seed
     if args.steps is not None:
         overrides["steps"] = args.steps
-    cfg = TrainConfig.from_dict(overrides)
+    cfg = TrainConfig.from_dict(overrides, _source(args))
     progress = _progress(args)
     model = train(cfg, args.out, resume=args.resume, progress=progress)
     from momentba_plugin.train.calibrate import calibrate_tau
@@ -95,7 +100,7 @@ def _run_pose(args, overrides) -> int:
     overrides["seed"] = args.seed
     if args.steps is not None:
         overrides["steps"] = args.steps
-    cfg = PoseTuningConfig.from_dict(overrides)
+    cfg = PoseTuningConfig.from_dict(overrides, _source(args))
     net, meta = load_network(args.weights)
     progress = _progress(args)
     result = tune(net.train(), float(meta["tau"]), cfg, args.out, progress=progress)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +35,7 @@ from momentba_plugin.covariance import moment_covariance, subpixel_peak
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.correlation import bilinear_sample, correlate, make_windows, sample_descriptors
 from momentba_plugin.frontend.network import STRIDE, DescriptorNet, NetworkConfig
+from momentba_plugin.train.options import config_from_mapping
 from momentba_plugin.train.pairs import View, homography_pair, render_pair
 from momentba_plugin.train.procedural import procedural_image
 
@@ -81,12 +82,8 @@ class TrainConfig:
     network: dict = field(default_factory=lambda: NetworkConfig().to_dict())
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ConfigError(f"training config: unknown keys {sorted(unknown)} (known: {sorted(known)})")
-        cfg = cls(**d)
+    def from_dict(cls, d: dict, source: str = "training config") -> "TrainConfig":
+        cfg = config_from_mapping(cls, d, source)
         cfg.crop = tuple(cfg.crop)
         return cfg
 

@@ -44,6 +44,7 @@ from momentba_plugin.geometry import lie_torch
 from momentba_plugin.geometry.correspondence import true_correspondences
 from momentba_plugin.geometry.lie import se3_exp, se3_inverse
 from momentba_plugin.train.descriptors import bilinear_target
+from momentba_plugin.train.options import config_from_mapping
 
 log = logging.getLogger(__name__)
 
@@ -87,12 +88,8 @@ class PoseTuningConfig:
                 raise ConfigError(f"pose tuning: {name} must be >= 1, got {getattr(self, name)!r}")
 
     @classmethod
-    def from_dict(cls, d: dict) -> "PoseTuningConfig":
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ConfigError(f"pose tuning config: unknown keys {sorted(unknown)} "
-                              f"(known: {sorted(cls.__dataclass_fields__)})")
-        return cls(**d)
+    def from_dict(cls, d: dict, source: str = "pose tuning config") -> "PoseTuningConfig":
+        return config_from_mapping(cls, d, source)
 
 
 @dataclass
