@@ -78,8 +78,9 @@ def test_config_defaults_and_yaml_round_trip(tmp_path):
     ("mapping:\n  windw: 5\n", ["mapping.windw", "vo.yaml"]),
     ("mappin:\n  window: 5\n", ["mappin", "vo.yaml"]),
     ("mapping:\n  window: ten\n", ["mapping.window", "int"]),
-    ("frontend:\n  kind: sift\n", ["frontend.kind", "sift"]),
-    ("mapping:\n  window: 0\n", ["mapping.window"]),
+    ("frontend:\n  kind: sift\n", ["frontend.kind", "sift", "vo.yaml"]),
+    ("mapping:\n  window: 0\n", ["mapping.window", "vo.yaml"]),
+    ("frontend:\n  calibration: {reference_px2: 0}\n", ["frontend.calibration.reference_px2", "vo.yaml"]),
     ("mapping: [1, 2]\n", ["mapping"]),
     ("a: [unclosed\n", ["vo.yaml", "YAML"]),
 ])

@@ -229,9 +229,10 @@ def config_from_dict(data: dict, source: str = "<dict>") -> VOConfig:
                                   f"{', '.join(sorted(known))}")
             updates[key] = _coerce(value, getattr(defaults, key), f"{name}.{key}", source)
         built[name] = replace(defaults, **updates)
-    cfg = replace(base, **built)
-    validate(cfg, source)
-    return cfg
+    try:
+        return replace(base, **built)  # VOConfig validates itself on construction ...
+    except ConfigError as exc:  # ... as "VOConfig": say which file (or dict) the values came from
+        raise ConfigError(str(exc).replace("VOConfig: ", f"{source}: ", 1)) from None
 
 
 def load_config(path) -> VOConfig:
