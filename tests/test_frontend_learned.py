@@ -168,6 +168,35 @@ def test_second_peak_matches_a_brute_force_search_on_random_maps():
         assert got[i] == best
 
 
+@pytest.mark.parametrize("plateaus", [False, True])
+def test_ambiguous_agrees_with_the_second_peak_margin(plateaus):
+    """The tracker's fast test `ambiguous` gives `peak - second_peak < margin` exactly, also with
+    masked cells, NaN outside the mask and ties (plateaus), for margins from tiny to large."""
+    import torch
+
+    from momentba_plugin.frontend.ambiguity import ambiguous, second_peak
+    rng = np.random.default_rng(7 + plateaus)
+    maps = (rng.random((200, 15, 19)) * rng.uniform(0.3, 0.8, (200, 1, 1))).astype(np.float32)
+    if plateaus:
+        maps = np.round(maps * 8) / 8
+    valid = rng.random(maps.shape) > 0.2
+    rows, cols = rng.integers(1, 14, 200), rng.integers(1, 18, 200)
+    maps[np.arange(200), rows, cols] = 1.0  # a main peak above the clutter of each map
+    valid[np.arange(200), rows, cols] = True
+    r2, c2 = (rows + 7) % 13 + 1, (cols + 8) % 16 + 1  # half the maps: a two-cell plateau at 0.9 far away
+    for dc in (0, 1):
+        maps[np.arange(100), r2[:100], c2[:100] + dc] = 0.9
+        valid[np.arange(100), r2[:100], c2[:100] + dc] = True
+    maps[~valid & (rng.random(maps.shape) > 0.5)] = np.nan  # NaN only where the mask hides it
+    t, v = torch.from_numpy(maps), torch.from_numpy(valid)
+    peak = np.where(valid, maps, -np.inf).reshape(len(maps), -1).max(1)
+    second = second_peak(t, v).numpy()
+    for margin in (1e-3, 0.15, 0.3, 0.6):
+        expected = (torch.from_numpy(peak) - torch.from_numpy(second)).numpy() < margin
+        assert 0 < expected.sum() < len(maps) or margin == 1e-3  # both answers occur
+        np.testing.assert_array_equal(ambiguous(t, v, margin), expected)
+
+
 def test_ratio_test_removes_wrong_tracks_on_a_synthetic_pair():
     """Two frames of a synthetic scene with repetitive and weak texture (truth from depth + poses):
     the ratio test (learned default) raises the fraction of valid tracks within 3 px and keeps most

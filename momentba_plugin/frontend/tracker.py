@@ -33,7 +33,7 @@ import torch
 
 from momentba_plugin.covariance import CovFlag, make_covariance, subpixel_peak
 from momentba_plugin.errors import ConfigError
-from momentba_plugin.frontend.ambiguity import second_peak
+from momentba_plugin.frontend.ambiguity import ambiguous
 from momentba_plugin.frontend.detector import DetectorOptions, select_keypoints, shi_tomasi_score
 from momentba_plugin.frontend.image import check_points, to_grey_float32
 from momentba_plugin.frontend.memory import keep_freed_memory
@@ -253,7 +253,7 @@ class SimilarityTracker:
         ratio = DEFAULT_PEAK_RATIO[self.kind] if opt.min_peak_ratio is None else opt.min_peak_ratio
         if ratio > 1:  # only on the tracks still valid: the maps are copied
             sel = np.flatnonzero(ok)
-            ok[sel] = (cov.peak[sel] - second_peak(resp[sel], valid[sel])).numpy() >= self.tau * math.log(ratio)
+            ok[sel] = ~ambiguous(resp[sel], valid[sel], self.tau * math.log(ratio))
         score = np.nan_to_num(score, nan=-1.0, posinf=-1.0, neginf=-1.0)
         response = resp.masked_fill_(~valid, 0.0).numpy()  # resp is this call's own tensor
         result = TrackResult(matched, ok, cov.Sigma.double().numpy(), response, score, origin, flags, fb_error)
