@@ -4,8 +4,8 @@ A match is ambiguous when the response map has another local maximum, away from 
 that is almost as high (repeated texture, a long edge, a blank wall). `second_peak` returns that
 maximum's value; `SimilarityTracker` rejects a track when it comes within tau * ln(min_peak_ratio)
 of the peak (TrackerOptions.min_peak_ratio). `ambiguous` answers that question directly, looking
-only at the cells within the margin of the peak (few, on a map worth tracking), about 5x cheaper
-than computing `second_peak` over every cell; both give the same answer (tested).
+only at the cells within the margin of the peak (few, on a map worth tracking): 5.9 instead of
+13.8 ms for 1000 41x41 maps (one measurement, quiet machine); both give the same answer (tested).
 """
 from __future__ import annotations
 

@@ -200,9 +200,7 @@ def batch_loss(model: Trainee, cfg: TrainConfig, pairs, offsets):
     win = make_windows(pb + offsets, cfg.radius, STRIDE, (mh, mw), (h, w), base_b)
     resp = correlate(desc_flat, ref, win)  # (N, S, S)
     tau = model.log_tau.exp()
-    logits = (resp / tau).masked_fill(torch.from_numpy(~win.valid), float("-inf")).flatten(1)
-    target = torch.from_numpy(bilinear_target(pb - win.origin + cfg.radius, 2 * cfg.radius + 1)).flatten(1)
-    ce = -(target * torch.log_softmax(logits, dim=1).clamp_min(-1e4)).sum(1).mean()
+    ce, logits = window_cross_entropy(resp, win.valid, pb - win.origin + cfg.radius, tau)
     size = 2 * cfg.radius + 1
     best = logits.argmax(1).numpy()
     found = np.c_[best % size, best // size] + win.origin - cfg.radius
@@ -232,6 +230,16 @@ def moment_nll(logits, valid, truth, inlier, cfg: TrainConfig) -> torch.Tensor:
     e = torch.from_numpy(truth[inlier.numpy()]).to(z.dtype) - mu
     maha = (e[:, None, :] @ torch.linalg.solve(Sigma, e[:, :, None]))[:, 0, 0]
     return (maha + torch.logdet(Sigma)).mean()
+
+
+def window_cross_entropy(resp, valid, truth, tau):
+    """(mean cross-entropy, logits (N, S*S)) of softmax(resp / tau) over the valid cells of the
+    response maps resp (N, S, S) against the true sub-pixel positions truth (N, 2) (map cells,
+    `bilinear_target`); valid: (N, S, S) bool (numpy or torch). Differentiable in resp and tau."""
+    valid = torch.as_tensor(valid)
+    logits = (resp / tau).masked_fill(~valid, float("-inf")).flatten(1)
+    target = torch.from_numpy(bilinear_target(truth, resp.shape[-1])).flatten(1)
+    return -(target * torch.log_softmax(logits, dim=1).clamp_min(-1e4)).sum(1).mean(), logits
 
 
 def bilinear_target(t, size):

@@ -42,8 +42,8 @@ from momentba_plugin.frontend.image import to_grey_float32
 from momentba_plugin.frontend.network import STRIDE
 from momentba_plugin.geometry import lie_torch
 from momentba_plugin.geometry.correspondence import true_correspondences
-from momentba_plugin.geometry.lie import se3_exp, se3_inverse
-from momentba_plugin.train.descriptors import bilinear_target
+from momentba_plugin.geometry.lie import se3_exp, se3_inverse, transform_points
+from momentba_plugin.train.descriptors import window_cross_entropy
 from momentba_plugin.train.options import config_from_mapping
 
 log = logging.getLogger(__name__)
@@ -132,17 +132,13 @@ def make_triplet(frames, T_wc, camera, n_points: int) -> Triplet | None:
         uv, vis = true_correspondences(kps, frames[0].depth, T_wc[0], T_wc[j], camera, frames[j].depth)
         truth.append(uv)
         visible &= vis
-    keep = visible & np.all([(t[:, 0] >= 24) & (t[:, 0] <= camera.width - 25) & (t[:, 1] >= 24)
-                             & (t[:, 1] <= camera.height - 25) for t in truth], axis=0)
+    keep = visible & camera.in_image(truth[0], border=24) & camera.in_image(truth[1], border=24)
     if keep.sum() < 20:
         return None
     kps = kps[keep]
     z = frames[0].depth[np.rint(kps[:, 1]).astype(int), np.rint(kps[:, 0]).astype(int)].astype(np.float64)
-    K = camera.K
-    rays = np.c_[kps, np.ones(len(kps))] @ np.linalg.inv(K).T
-    points_c = rays * z[:, None]
-    points_w = points_c @ T_wc[0][:3, :3].T + T_wc[0][:3, 3]
-    return Triplet(np.stack(grey), np.asarray(T_wc, np.float64), np.asarray(K, np.float64), kps,
+    points_w = transform_points(T_wc[0], camera.unproject(kps, z))
+    return Triplet(np.stack(grey), np.asarray(T_wc, np.float64), np.asarray(camera.K, np.float64), kps,
                    np.stack([t[keep] for t in truth]), points_w)
 
 
@@ -153,7 +149,7 @@ def triplet_loss(net, trip: Triplet, cfg: PoseTuningConfig, tau: float, rng: np.
     ill-conditioned Hessian at the solution: its pose term then contributes nothing)."""
     n = len(trip.kps)
     H, W = trip.images.shape[1:]
-    score, desc = net(torch.from_numpy(trip.images)[:, None])
+    _, desc = net(torch.from_numpy(trip.images)[:, None])
     mh, mw = desc.shape[-2:]
     desc_flat = F.normalize(desc, dim=1).permute(0, 2, 3, 1).reshape(-1, desc.shape[1])
     ref = sample_descriptors(desc_flat, trip.kps, STRIDE, (mh, mw), 0)
@@ -177,7 +173,7 @@ def triplet_loss(net, trip: Triplet, cfg: PoseTuningConfig, tau: float, rng: np.
     cam_idx = np.repeat([0, 1, 2], m)
     pt_idx = np.tile(np.arange(m), 3)
     T_cw_true = se3_inverse(trip.T_wc)
-    depth_med = float(np.median((trip.points_w @ T_cw_true[0][:3, :3].T + T_cw_true[0][:3, 3])[:, 2]))
+    depth_med = float(np.median(transform_points(T_cw_true[0], trip.points_w)[:, 2]))
     start = T_cw_true.copy()
     start[2] = _perturb(T_cw_true[2], rng, 0.01, 0.01 * depth_med)
     points0 = trip.points_w[both] + rng.normal(0.0, 0.005 * depth_med, (m, 3))
@@ -192,9 +188,7 @@ def triplet_loss(net, trip: Triplet, cfg: PoseTuningConfig, tau: float, rng: np.
     rot, trans = torch.linalg.vector_norm(xi[3:]), torch.linalg.vector_norm(xi[:3]) / depth_med
     pose = rot + trans
 
-    logits = (resp / tau).masked_fill(~valid, float("-inf")).flatten(1)
-    target = torch.from_numpy(bilinear_target(truth - win.origin + cfg.radius, 2 * cfg.radius + 1)).flatten(1)
-    ce = -(target * torch.log_softmax(logits, dim=1).clamp_min(-1e4)).sum(1).mean()
+    ce, _ = window_cross_entropy(resp, valid, truth - win.origin + cfg.radius, tau)
     err = np.linalg.norm(uv_track.detach().numpy() - truth, axis=1)
     stats = {"pose_deg": float(np.degrees(pose.item())), "rot_deg": float(np.degrees(rot.item())),
              "trans_rel": float(trans.item()), "ce": float(ce.item()), "within1": float(np.mean(err <= 1.0))}
@@ -207,7 +201,7 @@ def _well_posed_points(T_cw, points, cam_idx, pt_idx, uv, info, K, depth_med, ma
     infinity make its Hessian block singular, and `ba_layer` then gives no gradient at all; the VO
     culls such points too."""
     res = solve_ba(T_cw, points, cam_idx, pt_idx, uv.detach().numpy(), info.detach().numpy(), K, fixed=(0, 1))
-    z = res.points @ res.T_cw[0][:3, :3].T[:, 2] + res.T_cw[0][2, 3]
+    z = transform_points(res.T_cw[0], res.points)[:, 2]
     return np.isfinite(z) & (z > 0) & (z < max_depth_ratio * depth_med)
 
 
