@@ -104,8 +104,7 @@ class VisualOdometry:
         #: covariance calibration (FrontendConfig.calibration) of a similarity tracker's moments, for
         #: the tracker's own kind and covariance mode (None for other front-ends and modes)
         kind, mode = getattr(tracker, "kind", None), getattr(getattr(tracker, "covariance", None), "kind", None)
-        self._calibration = (replace(self.config.frontend, kind=kind, covariance=mode).calibration_parameters()
-                             if kind in ("learned", "ncc") else None)
+        self._calibration = replace(self.config.frontend, kind=kind, covariance=mode).calibration_parameters()
         self.state = INITIALISING
         self.map = Map(self.config.mapping.max_keyframes)
         self.tracks = Tracks()
