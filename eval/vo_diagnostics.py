@@ -142,27 +142,26 @@ def frame_rotation_errors(seq, vo) -> dict:
     return out
 
 
-def match_table(seq, vo):
-    """Arrays over every recorded match with ground truth: error (N, 2) px, cov (N, 2, 2), fill (N,),
-    mapped (N,), frame (N,), track id (N,)."""
-    cam = seq.camera
-    rows = {k: [] for k in ("err", "cov", "fill", "mapped", "frame", "tid")}
-    cache = {}
-
-    def frame(i):
-        if i not in cache:
-            cache.clear()
-            cache[i] = seq[i]
-        return cache[i]
-
+def match_truth(seq, vo) -> list:
+    """For every recorded match set with a valid track: (cur frame, track ids, TrackedFrame, has_point,
+    ok (valid tracks), true positions of the ok tracks (from the previous frame's depth + poses),
+    visible (of the ok tracks)). Computed once and shared by `match_table` and `pose_gating`."""
+    out = []
     for prev, cur, ids, ref_uv_d, tf, has_point in vo.matches:
         ok = tf.ok
         if not ok.any():
             continue
-        d_prev = np.asarray(seq[prev].depth, np.float64)
-        d_cur = np.asarray(seq[cur].depth, np.float64)
-        true, vis = true_correspondences(ref_uv_d[ok], d_prev, seq.groundtruth[prev], seq.groundtruth[cur], cam,
-                                         depth_b=d_cur)
+        true, vis = true_correspondences(ref_uv_d[ok], np.asarray(seq[prev].depth, np.float64), seq.groundtruth[prev],
+                                         seq.groundtruth[cur], seq.camera, depth_b=np.asarray(seq[cur].depth, np.float64))
+        out.append((cur, ids, tf, has_point, ok, true, vis))
+    return out
+
+
+def match_table(truth: list, vo):
+    """Arrays over every recorded match with ground truth (`match_truth`): error (N, 2) px, cov (N, 2, 2),
+    fill (N,), mapped (N,), frame (N,), track id (N,)."""
+    rows = {k: [] for k in ("err", "cov", "fill", "mapped", "frame", "tid")}
+    for cur, ids, tf, has_point, ok, true, vis in truth:
         rows["err"].append((tf.uv_d[ok] - true)[vis])
         rows["cov"].append(tf.cov[ok][vis])
         rows["fill"].append(np.array([vo.fill_of_track.get(int(t), False) for t in ids[ok][vis]], bool))
@@ -197,16 +196,11 @@ def summarise_matches(t: dict, label: str) -> list:
     return lines
 
 
-def pose_gating(seq, vo, log_pose):
+def pose_gating(match_truths: list, log_pose):
     """(true inliers, of them rejected, true outliers (> OUTLIER_PX), of them kept) over the
-    pose-only steps of a pinhole sequence (undistorted = distorted pixels)."""
+    pose-only steps of a pinhole sequence (undistorted = distorted pixels); match_truths: `match_truth`."""
     truth = {}
-    for prev, cur, _, ref_uv_d, tf, _ in vo.matches:
-        ok = tf.ok
-        if not ok.any():
-            continue
-        true, vis = true_correspondences(ref_uv_d[ok], np.asarray(seq[prev].depth, np.float64), seq.groundtruth[prev],
-                                         seq.groundtruth[cur], seq.camera, depth_b=np.asarray(seq[cur].depth, np.float64))
+    for cur, _, tf, _, ok, true, vis in match_truths:
         bad = np.linalg.norm(tf.uv_d[ok] - true, axis=1) > OUTLIER_PX
         truth[int(cur)] = {tuple(np.round(p, 6)): b for p, b in zip(tf.uv[ok][vis], bad[vis])}
     n_in = rej_in = n_out = kept_out = 0
@@ -240,13 +234,14 @@ def report(seq, args, options, overrides) -> dict:
         rot = frame_rotation_errors(seq, vo)
         per_frame[mode] = rot
         errs = np.array(list(rot.values()) or [np.nan])
-        t = match_table(seq, vo)
+        truth = match_truth(seq, vo)
+        t = match_table(truth, vo)
         print(f"\n## {mode}: {len(vo.frame_indices)}/{n_frames} frames, mean r_rel {errs.mean():.4f} deg/frame, "
               f"median {np.median(errs):.4f}, maps {len(vo.maps)}, keyframes {vo.counters['keyframes']}")
         print("\n".join(summarise_matches(t, mode)))
         if args.out:
             np.savez(Path(args.out) / f"matches_{mode}.npz", **t)
-        n_in, rej_in, n_out, kept_out = pose_gating(seq, vo, log_pose)
+        n_in, rej_in, n_out, kept_out = pose_gating(truth, log_pose)
         used = sum(len(p[1]) for p in log_pose)
         rejected = sum(int((~p[2]).sum()) for p in log_pose)
         ba_obs, ba_rej = sum(b[1] for b in log_ba), sum(b[2] for b in log_ba)
@@ -304,7 +299,7 @@ def main(argv=None) -> int:
             seq = _sequence(name)
             vo, _, _ = run_one(seq, "anisotropic", args.frontend, args.features, "mode", "mode", options,
                                args.max_frames, overrides)
-            tables.append(match_table(seq, vo))
+            tables.append(match_table(match_truth(seq, vo), vo))
             print(f"{name}: {len(vo.frame_indices)}/{len(seq)} frames tracked, {len(tables[-1]['err'])} matches "
                   "with ground truth")
         err = np.concatenate([t["err"] for t in tables])
