@@ -35,6 +35,7 @@ from momentba_plugin.covariance import moment_covariance, subpixel_peak
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.correlation import bilinear_sample, correlate, make_windows, sample_descriptors
 from momentba_plugin.frontend.network import STRIDE, DescriptorNet, NetworkConfig
+from momentba_plugin.frontend.tracker import TrackerOptions
 from momentba_plugin.train.options import config_from_mapping
 from momentba_plugin.train.pairs import View, homography_pair, render_pair
 from momentba_plugin.train.procedural import procedural_image
@@ -69,9 +70,9 @@ class TrainConfig:
     tau_init: float = 0.05
     score_weight: float = 0.2
     nll_weight: float = 0.1
-    eig_min: float = 0.25
-    eig_max: float = 100.0
-    sigma_w: float = 15.0
+    eig_min: float = TrackerOptions.eig_min  # the covariance settings the tracker uses (px², px)
+    eig_max: float = TrackerOptions.eig_max
+    sigma_w: float = TrackerOptions.sigma_w
     pair_fraction: float = 0.5
     max_gap: int = 3
     render_frames: int = 6

@@ -40,6 +40,7 @@ from momentba_plugin.frontend.correlation import correlate, make_windows, sample
 from momentba_plugin.frontend.detector import DetectorOptions, select_keypoints, shi_tomasi_score
 from momentba_plugin.frontend.image import to_grey_float32
 from momentba_plugin.frontend.network import STRIDE
+from momentba_plugin.frontend.tracker import TrackerOptions
 from momentba_plugin.geometry import lie_torch
 from momentba_plugin.geometry.correspondence import true_correspondences
 from momentba_plugin.geometry.lie import se3_exp, se3_inverse, transform_points
@@ -72,9 +73,9 @@ class PoseTuningConfig:
     max_offset: float = 3.0
     lr: float = 1e-4
     ce_weight: float = 0.05
-    eig_min: float = 0.25
-    eig_max: float = 100.0
-    sigma_w: float = 15.0
+    eig_min: float = TrackerOptions.eig_min  # the covariance settings the tracker uses (px², px)
+    eig_max: float = TrackerOptions.eig_max
+    sigma_w: float = TrackerOptions.sigma_w
     eval_triplets: int = 8
     log_every: int = 10
     threads: int = 1
