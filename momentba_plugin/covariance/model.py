@@ -19,7 +19,7 @@ import torch
 
 from momentba_plugin.covariance import checks
 from momentba_plugin.covariance.flags import CovFlag
-from momentba_plugin.covariance.moments import window_moments
+from momentba_plugin.covariance.moments import compiled_step, window_moments
 from momentba_plugin.covariance.peak import subpixel_peak
 from momentba_plugin.covariance.structure import structure_covariance
 from momentba_plugin.errors import ConfigError
@@ -80,16 +80,29 @@ class CovarianceModel:
             raise ConfigError(f"structure_window: expected an integer >= 1, got {self.structure_window!r}")
 
     def from_response(self, response, valid=None, *, return_entropy: bool = False) -> CovarianceResult:
-        """Sub-pixel match and covariance of N response maps (N, H, W); valid: optional bool mask."""
-        return self.covariance_at(locate_peaks(response, valid), return_entropy=return_entropy)
+        """Sub-pixel match and covariance of N response maps (N, H, W); valid: optional bool mask.
+        Where the compiled kernel is eligible (no entropy asked for), peaks and moments come from
+        one pass over each map."""
+        response, valid = checks.response_maps(response, valid)
+        fast = None if return_entropy else compiled_step(response, valid, None, **self._moment_settings())
+        if fast is None:
+            return self.covariance_at(locate_peaks(response, valid), return_entropy=return_entropy)
+        (mu, peak, border), mom = fast
+        return self._result(Peaks(response, valid, mu, peak, border), mom)
 
     def covariance_at(self, peaks: "Peaks", *, return_entropy: bool = False) -> CovarianceResult:
         """The covariance step on already located peaks (the part that depends on tau, sigma_w, kind)."""
+        mom = window_moments(peaks.C, peaks.mu, peaks.peak, peaks.valid, **self._moment_settings(),
+                             want_entropy=return_entropy)
+        return self._result(peaks, mom)
+
+    def _moment_settings(self) -> dict:
+        """The keyword arguments of `window_moments` / `compiled_step` this model fixes."""
+        return dict(tau=self.tau, sigma_w=self.sigma_w, eig_bounds=(self.eig_min, self.eig_max), cell_size=self.cell_size)
+
+    def _result(self, peaks: "Peaks", mom) -> CovarianceResult:
+        """CovarianceResult of this kind from the located peaks and their moment covariance."""
         C, valid, mu = peaks.C, peaks.valid, peaks.mu
-        mom = window_moments(
-            C, mu, peaks.peak, valid, tau=self.tau, sigma_w=self.sigma_w, eig_bounds=(self.eig_min, self.eig_max),
-            cell_size=self.cell_size, want_entropy=return_entropy,
-        )
         flags = mom.flags | peaks.flags
         if self.kind == "anisotropic":  # window_moments already gave the uninformative maps eig_max * I
             Sigma = mom.Sigma

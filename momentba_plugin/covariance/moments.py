@@ -20,16 +20,21 @@ L2 cache instead of memory (1000 NCC maps, one thread: 3.12 -> 2.95 ms for the w
 "Covariances"; a modest gain, as the passes are not only memory-bound). Each g is normalised to 1
 at the grid point nearest mu (exact, it cancels) so a mu outside the map does not underflow. Rare
 maps (NaN, empty, possibly flat) are handled on the side, never in the main passes.
+
+Compiled fast path: where `fastpath.eligible` (kernel built, CPU float32 contiguous maps, no
+autograd, neither entropy nor P asked for), `compiled_step` runs all of the above, and the peak
+step, per map in one C pass (`_fastpeaks.c`); this torch code is its reference.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from momentba_plugin.covariance import checks
+from momentba_plugin.covariance import checks, fastpath, spectral
 from momentba_plugin.covariance.flags import CovFlag
 from momentba_plugin.covariance.peak import argmax_2d
 from momentba_plugin.covariance.spectral import clamp_eigenvalues
@@ -88,13 +93,14 @@ def moment_covariance(
     """
     response, valid = checks.response_maps(response, valid)
     mu = checks.points("mu", mu, response.shape[0], response)
-    _, cmax = argmax_2d(response, valid)
-    res = window_moments(
-        response, mu, cmax, valid,
-        tau=checks.positive("tau", tau), sigma_w=checks.positive("sigma_w", sigma_w),
-        eig_bounds=checks.eig_bounds(eig_min, eig_max), cell_size=checks.positive("cell_size", cell_size),
-        want_entropy=return_entropy, want_P=return_P,
-    )
+    settings = dict(tau=checks.positive("tau", tau), sigma_w=checks.positive("sigma_w", sigma_w),
+                    eig_bounds=checks.eig_bounds(eig_min, eig_max), cell_size=checks.positive("cell_size", cell_size))
+    fast = None if (return_entropy or return_P) else compiled_step(response, valid, mu, **settings)
+    if fast is not None:
+        res = fast[1]
+    else:
+        _, cmax = argmax_2d(response, valid)
+        res = window_moments(response, mu, cmax, valid, **settings, want_entropy=return_entropy, want_P=return_P)
     return res if (return_details or return_entropy or return_P) else res.Sigma
 
 
@@ -123,9 +129,13 @@ def window_moments(
     """Core of `moment_covariance` on checked arguments.
 
     C: (N, H, W) response (cells outside `valid` may hold anything); cmax: (N,) its detached
-    maximum over the valid cells (`peak.argmax_2d`, which the caller has from the peak step). See
-    `moment_covariance` for the rest.
+    maximum over the valid cells (`peak.argmax_2d`, which the caller has from the peak step; the
+    compiled route finds the same value itself). See `moment_covariance` for the rest.
     """
+    if not (want_entropy or want_P):
+        fast = compiled_step(C, valid, mu, tau=tau, sigma_w=sigma_w, eig_bounds=eig_bounds, cell_size=cell_size)
+        if fast is not None:
+            return fast[1]
     N, H, W = C.shape
     eig_min, eig_max = eig_bounds
     dtype, device = C.dtype, C.device
@@ -184,6 +194,36 @@ def window_moments(
             P = torch.where(broken[:, None, None], uniform, P)
         res.P = P
     return res
+
+
+def compiled_step(C, valid, mu, *, tau: float, sigma_w: float, eig_bounds: tuple[float, float],
+                  cell_size: float = 1.0):
+    """`window_moments` (no entropy, no P) through the compiled kernel, or None where
+    `fastpath.eligible` says no. mu None: the kernel also locates the peaks (`peak.subpixel_peak`)
+    in the same pass. Returns (located, MomentResult), located = (mu (N, 2), peak (N,),
+    BORDER_PEAK flags (N,) int32) or None when mu was given."""
+    if not fastpath.eligible(C, valid, mu):
+        return None
+    N, H, W = C.shape
+    params = kernel_params(tau, sigma_w, eig_bounds, cell_size, H, W)
+    mode = fastpath.MOMENTS | (fastpath.LOCATE if mu is None else 0)
+    out = fastpath.covariance(C, valid, mode, params, mu)
+    located = (out["mu"], out["peak"], out["peak_flags"]) if mu is None else None
+    res = MomentResult(Sigma=out["Sigma"], eigvals=out["eigvals"], raw=out["raw"],
+                       mean_offset=out["mean_offset"], flags=out["flags"])
+    return located, res
+
+
+@functools.lru_cache(maxsize=64)
+def kernel_params(tau: float, sigma_w: float, eig_bounds: tuple[float, float], cell_size: float,
+                  H: int, W: int) -> fastpath.KernelParams:
+    """The compiled kernel's scalars for float32 maps of H x W cells (the constants of `window_moments`)."""
+    floor = logit_floor(torch.float32)
+    return fastpath.KernelParams(
+        inv_tau=1.0 / tau, floor=floor, flat_span=FLAT_TOL * tau, z_min=math.exp(floor) * H * W,
+        inv2s2=1.0 / (2.0 * sigma_w * sigma_w), cell_size=cell_size, eig_min=eig_bounds[0], eig_max=eig_bounds[1],
+        rel_degenerate=spectral._REL_DEGENERATE, tiny=float(torch.finfo(torch.float32).tiny),
+    )
 
 
 def exp_logits(C, cmax, valid, inv_tau: float, floor: float, keep_logits: bool = False, out=None):

@@ -13,12 +13,16 @@ otherwise (a ridge or a saddle) each axis with negative curvature gets its 1-D s
 (resp. -c/(2g)) and the other none. The offset is clamped to +-0.5 cell per axis. An argmax on the
 map edge or beside a masked cell has no 3x3 neighbourhood: it stays at the integer cell and is
 flagged BORDER_PEAK.
+
+Where `fastpath.eligible` (CPU float32 maps, no autograd), `subpixel_peak` runs the compiled
+kernel (`_fastpeaks.c`: the same argmax and fit in one pass per map); this code is its reference.
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 
+from momentba_plugin.covariance import fastpath
 from momentba_plugin.covariance.flags import CovFlag
 
 
@@ -110,6 +114,9 @@ def subpixel_peak(C: torch.Tensor, valid: torch.Tensor | None = None):
     Returns (mu (N, 2) in map cells, x = column, y = row; peak value (N,), -inf where no cell is
     valid; flags (N,) int32 with BORDER_PEAK). mu is differentiable in C through the fit.
     """
+    if fastpath.eligible(C, valid):
+        out = fastpath.covariance(C, valid, fastpath.LOCATE)
+        return out["mu"], out["peak"], out["peak_flags"]
     idx, peak = argmax_2d(C, valid)
     off, border = subpixel_offset(C, idx, valid)
     W = C.shape[2]
