@@ -154,6 +154,26 @@ def test_table_layout_and_missing_scores():
     assert lines[-1] == "r_rel anisotropic vs constant: A ncc -25.0 %"
 
 
+def test_suite_means_compare_modes_on_common_sequences():
+    from momentba_plugin.vo.experiment import suite_means
+
+    def row(seq, cov, r_rel, t_rel=0.01, tracked=10):
+        return {"sequence": seq, "frontend": "ncc", "covariance": cov, "frames_tracked": tracked,
+                "frames_total": 10, "r_rel": r_rel, "t_rel": t_rel, "delta": 1}
+
+    rows = [row("A", "constant", 0.2), row("A", "anisotropic", 0.1, 0.02),
+            row("B", "constant", 0.4), row("B", "anisotropic", 0.2, 0.04, 8),
+            row("C", "constant", 1.0), row("C", "anisotropic", None, None, 0)]  # C: not scored by every mode
+    means = {m["covariance"]: m for m in suite_means(rows)}
+    assert means["constant"]["sequences"] == 2 and means["constant"]["r_rel"] == pytest.approx(0.3)
+    assert means["anisotropic"]["r_rel"] == pytest.approx(0.15)
+    assert means["anisotropic"]["t_rel"] == pytest.approx(0.03)
+    assert (means["anisotropic"]["frames_tracked"], means["anisotropic"]["frames_total"]) == (18, 20)
+    assert means["anisotropic vs constant"]["r_rel"] == pytest.approx(-0.5)
+    assert "| ncc | anisotropic vs constant | 2 | -50.0 % | | |" in markdown_table(rows).splitlines()
+    assert suite_means(rows[:2]) == []  # one sequence: no means
+
+
 def test_orb_runs_once_per_sequence(tmp_path):
     from momentba_plugin.vo.experiment import plan_jobs
 
@@ -170,6 +190,8 @@ def test_shipped_experiments_load(shared_data):
     configs = Path(__file__).resolve().parents[1] / "eval" / "experiments"
     example = load_experiment(configs / "example.yaml")
     assert [s.path for s in example.sequences] == ["synthetic:hospital:60:0", "synthetic:room:60:0"]
+    suite = load_experiment(configs / "synthetic_suite.yaml")
+    assert len(suite.sequences) == 14 and tuple(suite.frontends) == ("ncc", "learned")
     clips = load_experiment(configs / "shared_clips.yaml")
     for spec, folder in zip(clips.sequences, ("kitti_odometry", "tartanair_hospital_P000", "euroc_V1_01_micro")):
         assert spec.path == str(shared_data(folder))

@@ -278,6 +278,34 @@ def anisotropic_change(rows) -> list:
     return out
 
 
+def suite_means(rows) -> list:
+    """Per front-end, the mean r_rel (deg/frame) and t_rel (m/frame) of each covariance mode over the
+    sequences that every mode of that front-end scored (so the modes are compared on the same runs),
+    and the anisotropic-vs-constant change of those means: [{frontend, covariance, sequences, r_rel,
+    t_rel, frames_tracked, frames_total}] plus, per front-end with both modes, a row with covariance
+    'anisotropic vs constant' holding the relative r_rel change in r_rel."""
+    out = []
+    for fe in dict.fromkeys(r["frontend"] for r in rows):
+        mine = [r for r in rows if r["frontend"] == fe]
+        modes = list(dict.fromkeys(r["covariance"] for r in mine))
+        scored = {m: {r["sequence"]: r for r in mine if r["covariance"] == m and r["r_rel"] is not None} for m in modes}
+        common = [s for s in dict.fromkeys(r["sequence"] for r in mine) if all(s in scored[m] for m in modes)]
+        if len(common) < 2:
+            continue
+        means = {}
+        for m in modes:
+            runs = [scored[m][s] for s in common]
+            means[m] = sum(r["r_rel"] for r in runs) / len(runs)
+            out.append({"frontend": fe, "covariance": m, "sequences": len(common), "r_rel": means[m],
+                        "t_rel": sum(r["t_rel"] for r in runs) / len(runs),
+                        "frames_tracked": sum(r["frames_tracked"] for r in runs),
+                        "frames_total": sum(r["frames_total"] for r in runs)})
+        if "constant" in means and "anisotropic" in means and means["constant"]:
+            out.append({"frontend": fe, "covariance": "anisotropic vs constant", "sequences": len(common),
+                        "r_rel": (means["anisotropic"] - means["constant"]) / means["constant"]})
+    return out
+
+
 def _cell(r) -> str:
     if r is None:
         return "–"
@@ -300,6 +328,17 @@ def markdown_table(rows) -> str:
     delta = sorted({r["delta"] for r in rows})
     lines += ["", f"Cells: r_rel (deg/frame) / t_rel (m/frame) (frames tracked); RPE delta "
                   f"{', '.join(map(str, delta))}, Sim(3) aligned, mean over the tracked frames."]
+    means = suite_means(rows)
+    if means:
+        lines += ["", "Means over the sequences that every covariance mode of a front-end scored:", "",
+                  "| front-end | covariance | sequences | mean r_rel (deg/frame) | mean t_rel (m/frame) | frames tracked |",
+                  "| --- | --- | ---: | ---: | ---: | ---: |"]
+        for m in means:
+            if "t_rel" in m:
+                lines.append(f"| {m['frontend']} | {m['covariance']} | {m['sequences']} | {m['r_rel']:.4f} | "
+                             f"{m['t_rel']:.5f} | {m['frames_tracked']}/{m['frames_total']} |")
+            else:
+                lines.append(f"| {m['frontend']} | {m['covariance']} | {m['sequences']} | {100 * m['r_rel']:+.1f} % | | |")
     changes = anisotropic_change(rows)
     if changes:
         lines += ["", "r_rel anisotropic vs constant: " + "; ".join(
@@ -308,13 +347,14 @@ def markdown_table(rows) -> str:
 
 
 def write_results(rows, out, source: str | None = None) -> str:
-    """OUT/results.json ({experiment, rows, anisotropic_vs_constant}) and OUT/results.md; returns
+    """OUT/results.json ({experiment, rows, anisotropic_vs_constant, means}) and OUT/results.md; returns
     the markdown."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     table = markdown_table(rows)
     (out / "results.md").write_text(table + "\n")
     (out / "results.json").write_text(json.dumps(
-        {"experiment": source, "rows": rows, "anisotropic_vs_constant": anisotropic_change(rows)},
+        {"experiment": source, "rows": rows, "anisotropic_vs_constant": anisotropic_change(rows),
+         "means": suite_means(rows)},
         indent=1, default=float))
     return table
