@@ -237,3 +237,67 @@ def test_cost_matches_gtsam_graph_error():
                                                         gtsam.symbol("l", int(pb.pt_idx[i])), Kc))
     ours = ba_cost(pb.T_init, pb.points_init, pb.cam_idx, pb.pt_idx, pb.uv, pb.info, pb.K)
     assert ours == pytest.approx(graph.error(values), rel=1e-8)
+
+
+def _per_observation_normal_equations(state, T, X, exact: bool):
+    """Reference normal equations by a loop over observations: J_i (2 x 9) from the single-observation
+    Jacobians, Huber IRLS weight, and (exact mode, outside the Huber region) the projection
+    (I - n n^T) on the Hessian rows; summed per free camera / free point."""
+    p = state.prob
+    k = p.huber_k
+    F, P = state.free_cams.size, state.free_pts.size
+    cid = {c: i for i, c in enumerate(state.free_cams)}
+    pid = {q: i for i, q in enumerate(state.free_pts)}
+    Hcc, gc, Hpp, gp = np.zeros((F, 6, 6)), np.zeros((F, 6)), np.zeros((P, 3, 3)), np.zeros((P, 3))
+    Hcp = []
+    for o in range(state.cam.size):
+        c, q = state.cam[o], state.pt[o]
+        Xc = (T[c, :3, :3] @ X[q] + T[c, :3, 3])[:, None]
+        U = state.U_t[:, o:o + 1]
+        e = jac.whitened_residuals(Xc, state.uv_t[:, o:o + 1], U, p.K)[:, 0]
+        Jc, Jp = jac.whitened_jacobians(Xc, T[c, :3, :3][:, :, None], U, p.K)
+        J = np.concatenate([Jc[:, :, 0], Jp[:, :, 0]], axis=1)
+        norm = np.linalg.norm(e)
+        w = 1.0 if norm <= k else k / norm
+        J, e = np.sqrt(w) * J, np.sqrt(w) * e
+        Jh = J - np.outer(e, e) @ J / (e @ e) if (exact and norm > k) else J
+        H, g = Jh.T @ Jh, J.T @ e
+        if c in cid:
+            Hcc[cid[c]] += H[:6, :6]
+            gc[cid[c]] += g[:6]
+        if q in pid:
+            Hpp[pid[q]] += H[6:, 6:]
+            gp[pid[q]] += g[6:]
+        if c in cid and q in pid:
+            Hcp.append(H[:6, 6:])
+    return Hcc, gc, Hpp, gp, np.stack(Hcp, axis=-1)
+
+
+@pytest.mark.parametrize("mode", ["irls", "exact"])
+def test_vectorised_normal_equations_equal_the_per_observation_sums(mode):
+    from momentba_plugin.ba.lm import _State
+    from momentba_plugin.ba.problem import build_problem
+
+    pb = make_problem(4, 30, seed=5, outlier_fraction=0.2)  # at the truth the outliers lie beyond Huber's k
+    prob = build_problem(pb.T_true, pb.points_true, pb.cam_idx, pb.pt_idx, pb.uv, pb.info, pb.K, fixed=(0, 1))
+    state = _State(prob, prob.valid.copy())
+    T, X = prob.T_cw, prob.points
+    _, s, _ = state.evaluate(T, X)
+    assert (s > prob.huber_k ** 2).sum() >= 5 and (s <= prob.huber_k ** 2).sum() >= 5
+    ne = state.linearize(T, X, mode)
+    Hcc, gc, Hpp, gp, Hcp = _per_observation_normal_equations(state, T, X, exact=mode == "exact")
+    for got, want in ((ne.Hcc, Hcc), (ne.gc, gc), (ne.Hpp, Hpp), (ne.gp, gp), (ne.Hcp, Hcp)):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
+
+
+def test_lm_state_recomputes_residuals_at_a_new_estimate():
+    """The state keeps the last evaluated estimate's residuals; a different (T, X) is evaluated anew."""
+    from momentba_plugin.ba.lm import _State
+    from momentba_plugin.ba.problem import build_problem
+
+    pb = make_problem(3, 20, seed=3)
+    prob = build_problem(pb.T_init, pb.points_init, pb.cam_idx, pb.pt_idx, pb.uv, pb.info, pb.K, fixed=(0, 1))
+    state = _State(prob, prob.valid.copy())
+    for T, X in ((pb.T_init, pb.points_init), (pb.T_true, pb.points_true), (pb.T_init, pb.points_true)):
+        cost, _, _ = state.evaluate(T, X)
+        assert cost == pytest.approx(_reference_cost(T, X, pb), rel=1e-10)

@@ -87,11 +87,24 @@ class _State:
         pid = np.full(len(p.points), -1)
         pid[self.free_pts] = np.arange(self.free_pts.size)
         self.structure = Structure.build(cid[self.cam], pid[self.pt], self.free_cams.size, self.free_pts.size)
+        self._at = None  # (T, X, rows, Xc, e) of the last estimate evaluated
+
+    def residuals(self, T, X):
+        """(pose rows (3, 4, O) of `jac.camera_rows`, Xc (3, O), e (2, O)) at (T, X). The last result
+        is kept: LM evaluates a step's cost and then linearises at that same accepted estimate (T and
+        X are never modified in place: `apply` returns new arrays)."""
+        at = self._at
+        if at is not None and at[0] is T and at[1] is X:
+            return at[2:]
+        rows = jac.camera_rows(T, self.cam)
+        Xc = jac.transform_rows(rows, np.take(X.T, self.pt, axis=1))
+        e = jac.whitened_residuals(Xc, self.uv_t, self.U_t, self.prob.K)
+        self._at = (T, X, rows, Xc, e)
+        return rows, Xc, e
 
     def evaluate(self, T, X):
         """(cost, s = e^2 per active observation, min depth)."""
-        Xc = jac.camera_points(T, X, self.cam, self.pt)
-        e = jac.whitened_residuals(Xc, self.uv_t, self.U_t, self.prob.K)
+        _, Xc, e = self.residuals(T, X)
         s = (e * e).sum(0)
         return float(jac.huber_rho(s, self.prob.huber_k).sum()), s, Xc[2].min(initial=np.inf)
 
@@ -103,22 +116,26 @@ class _State:
         rows are projected onto the direction orthogonal to e, ``w J^T (I - n n^T) J`` (n = e/|e|):
         the exact Hessian of rho(e(x)) up to the residuals' own curvature. The gradient is the same.
         """
-        Xc = jac.camera_points(T, X, self.cam, self.pt)
-        e = jac.whitened_residuals(Xc, self.uv_t, self.U_t, self.prob.K)
-        Jc, Jp = jac.whitened_jacobians(Xc, T[self.cam, :3, :3].transpose(1, 2, 0), self.U_t, self.prob.K)
+        rows, Xc, e = self.residuals(T, X)
+        Jc, Jp = jac.whitened_jacobians(Xc, rows[:, :3], self.U_t, self.prob.K)
         if not np.isfinite(self.prob.huber_k):
             return assemble_gauss_newton(self.structure, Jc, Jp, e)
         s = (e * e).sum(0)
         sw = np.sqrt(jac.huber_weights(s, self.prob.huber_k))
         e, Jc, Jp = e * sw, Jc * sw, Jp * sw
-        outside = s > self.prob.huber_k ** 2
-        if robust_hessian != "exact" or not outside.any():
+        outside = np.flatnonzero(s > self.prob.huber_k ** 2)
+        if robust_hessian != "exact" or not outside.size:
             return assemble_gauss_newton(self.structure, Jc, Jp, e)
-        n = np.where(outside, e / np.sqrt(np.maximum((e * e).sum(0), 1e-300)), 0.0)   # (2, O), 0 inside
+        eo = e[:, outside]
+        n = eo / np.sqrt(np.maximum((eo * eo).sum(0), 1e-300))   # (2, outside)
 
         def project(J):
-            nJ = n[0] * J[0] + n[1] * J[1]
-            return J - n[:, None, :] * nJ[None]
+            """J with the rows of the observations outside projected (the others unchanged)."""
+            Jo = J[..., outside]
+            nJ = n[0] * Jo[0] + n[1] * Jo[1]
+            out = J.copy()
+            out[..., outside] = Jo - n[:, None, :] * nJ[None]
+            return out
 
         return assemble_gauss_newton(self.structure, Jc, Jp, e, project(Jc), project(Jp))
 
@@ -184,7 +201,7 @@ def _levenberg_marquardt(state: _State, T, X, cfg: LMSettings, history: list):
 def _classify(prob: Problem, state: _State, T, X, threshold: float) -> np.ndarray:
     """(O,) True for active observations with e^2 <= threshold and positive depth."""
     _, s, _ = state.evaluate(T, X)
-    Xc = jac.camera_points(T, X, state.cam, state.pt)
+    _, Xc, _ = state.residuals(T, X)
     good = np.zeros(len(prob.cam), dtype=bool)
     good[state.active] = (s <= threshold) & (Xc[2] > MIN_DEPTH)
     return good

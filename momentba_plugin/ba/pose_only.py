@@ -38,15 +38,15 @@ class PoseResult:
 
 
 def _linear_system(T, Xw_t, uv_t, U_t, K, k):
-    """(H (6, 6), g (6,), cost) of the IRLS-weighted Gauss-Newton model over the given observations."""
-    R = T[:3, :3]
-    Xc = R @ Xw_t + T[:3, 3:4]
+    """(H (6, 6), g (6,), cost, min depth) of the IRLS-weighted Gauss-Newton model over the given
+    observations."""
+    Xc = T[:3, :3] @ Xw_t + T[:3, 3:4]
     e = jac.whitened_residuals(Xc, uv_t, U_t, K)
     s = (e * e).sum(0)
-    Jc, _ = jac.whitened_jacobians(Xc, np.broadcast_to(R[:, :, None], (3, 3, Xc.shape[1])), U_t, K)
+    Jc = jac.whitened_pose_jacobian(Xc, U_t, K)
     sw = np.sqrt(jac.huber_weights(s, k))
     A = (Jc * sw).transpose(1, 0, 2).reshape(6, -1)
-    return A @ A.T, A @ (e * sw).ravel(), float(jac.huber_rho(s, k).sum())
+    return A @ A.T, A @ (e * sw).ravel(), float(jac.huber_rho(s, k).sum()), Xc[2].min(initial=np.inf)
 
 
 def _chi2_and_depth(T, Xw_t, uv_t, U_t, K):
@@ -58,7 +58,7 @@ def _chi2_and_depth(T, Xw_t, uv_t, U_t, K):
 def _lm(T, Xw_t, uv_t, U_t, K, k, iters):
     """At most ``iters`` LM iterations on the 6-dof pose; returns (T, iterations done)."""
     lam = 1e-5
-    H, g, cost = _linear_system(T, Xw_t, uv_t, U_t, K, k)
+    H, g, cost, _ = _linear_system(T, Xw_t, uv_t, U_t, K, k)
     for it in range(1, iters + 1):
         D = np.clip(np.diag(H), 1e-6, 1e32)
         for _ in range(10):
@@ -68,9 +68,8 @@ def _lm(T, Xw_t, uv_t, U_t, K, k, iters):
                 lam *= 10.0
                 continue
             T_new = se3_exp(d) @ T
-            _, depth = _chi2_and_depth(T_new, Xw_t, uv_t, U_t, K)
-            H_new, g_new, cost_new = _linear_system(T_new, Xw_t, uv_t, U_t, K, k)
-            if depth.min(initial=np.inf) > MIN_DEPTH and cost_new < cost:
+            H_new, g_new, cost_new, depth = _linear_system(T_new, Xw_t, uv_t, U_t, K, k)
+            if depth > MIN_DEPTH and cost_new < cost:
                 T, H, g, lam = T_new, H_new, g_new, max(lam / 3.0, 1e-12)
                 rel = (cost - cost_new) / max(cost, 1e-300)
                 cost = cost_new
@@ -120,7 +119,7 @@ def solve_pose(T_cw, points_w, uv, info, K, *, huber=5.991, rounds=4, iters_per_
     cov = None
     msg = f"{int(usable.sum() - inliers.sum())} of {int(usable.sum())} usable observations are outliers"
     if sel.size:
-        H, _, cost = _linear_system(T, Xw_t[:, sel], uv_t[:, sel], U_t[:, sel], Kv, prob.huber_k)
+        H, _, cost, _ = _linear_system(T, Xw_t[:, sel], uv_t[:, sel], U_t[:, sel], Kv, prob.huber_k)
         if compute_covariance:
             try:
                 cov = np.linalg.inv(np.linalg.cholesky(H)).T @ np.linalg.inv(np.linalg.cholesky(H))

@@ -158,6 +158,17 @@ def _outer_sum(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return A[0, :, None] * B[0, None] + A[1, :, None] * B[1, None]
 
 
+def _outer_self(A: np.ndarray) -> np.ndarray:
+    """`_outer_sum(A, A)`, (2, a, O) -> (a, a, O): the upper triangle computed, the lower mirrored
+    (the same numbers: products commute)."""
+    a = A.shape[1]
+    out = np.empty((a, a, A.shape[2]))
+    for i in range(a):  # a loop over the a <= 6 rows, not over observations
+        out[i, i:] = A[0, i] * A[0, i:] + A[1, i] * A[1, i:]
+        out[i + 1:, i] = out[i, i + 1:]
+    return out
+
+
 def assemble_gauss_newton(structure: Structure, Jc: np.ndarray, Jp: np.ndarray, e: np.ndarray,
                           Jc_h: np.ndarray | None = None, Jp_h: np.ndarray | None = None) -> NormalEquations:
     """Normal equations from whitened, weighted Jacobians (observation axis last): gradient J^T e,
@@ -166,7 +177,7 @@ def assemble_gauss_newton(structure: Structure, Jc: np.ndarray, Jp: np.ndarray, 
     Jc_h = Jc if Jc_h is None else Jc_h
     Jp_h = Jp if Jp_h is None else Jp_h
     Hcc, gc = s.cam_seg.gram(Jc_h, Jc, e)
-    return NormalEquations(s, Hcc, gc, s.pt_seg.sum(_outer_sum(Jp_h, Jp_h)), s.pt_seg.sum(Jp[0] * e[0] + Jp[1] * e[1]),
+    return NormalEquations(s, Hcc, gc, s.pt_seg.sum(_outer_self(Jp_h)), s.pt_seg.sum(Jp[0] * e[0] + Jp[1] * e[1]),
                            _outer_sum(Jc_h[..., s.cross], Jp_h[..., s.cross]))
 
 
