@@ -111,3 +111,38 @@ def test_shipped_eval_configs_load():
     for p in configs:
         load_config(p)
     assert load_config(configs[[p.name for p in configs].index("default.yaml")]) == VOConfig()
+
+
+def _random_map(seed=0, n_kf=8, n_pts=60):
+    """Keyframes at random poses observing random subsets of points (some rows without a point)."""
+    from momentba_plugin.geometry.lie import se3_exp
+
+    rng = np.random.default_rng(seed)
+    m = Map(max_keyframes=30)
+    pids = m.points.add(rng.normal(size=(n_pts, 3)) + [0, 0, 5], 0, np.zeros((n_pts, 3)))
+    for k in range(n_kf):
+        rows = np.sort(rng.choice(n_pts + 20, size=40, replace=False))  # track ids; >= n_pts: no point
+        kf = _kf(m, k, rows, np.where(rows < n_pts, pids[np.minimum(rows, n_pts - 1)], -1))
+        kf.T_cw = se3_exp(rng.normal(scale=0.2, size=6))
+    return m
+
+
+def test_vectorised_covisibility_normals_and_removal_equal_per_keyframe_loops():
+    m = _random_map()
+    kfs = m.keyframe_list()
+    kf = kfs[3]
+    mine = set(kf.point_id[kf.point_id >= 0].tolist())
+    want = {o.id: sum(int(p) in mine for p in o.point_id) for o in kfs if o.id != kf.id}
+    assert m.covisibility(kf) == {i: n for i, n in want.items() if n}
+    # normals: mean unit direction from the observing keyframes' centres, point by point
+    m.update_normals(m.points.id)
+    for j, pid in enumerate(m.points.id):
+        dirs = [m.points.xyz[j] - o.centre for o in kfs if pid in o.point_id]
+        if not dirs:
+            continue
+        mean = np.sum([d / np.linalg.norm(d) for d in dirs], axis=0)
+        np.testing.assert_allclose(m.points.normal[j], mean / np.linalg.norm(mean), atol=1e-12)
+    gone = m.points.id[::3]
+    m.remove_points(gone)
+    assert not any(np.isin(o.point_id, gone).any() for o in kfs)
+    assert all(np.isin(o.point_id[o.point_id >= 0], m.points.id).all() for o in kfs)

@@ -125,8 +125,10 @@ def local_window(m: Map, kf: Keyframe, cfg: MappingConfig):
     window = sorted([kf.id] + best)
     local = np.unique(np.concatenate([m.keyframes[i].point_id for i in window]))
     local = local[local >= 0]
-    fixed = sorted(i for i, other in m.keyframes.items()
-                   if i not in window and len(local) and np.isin(other.point_id, local).any())
+    outside = [other for i, other in m.keyframes.items() if i not in window]
+    pos, pid = m.point_id_table(outside)
+    sees_local = np.bincount(pos[np.isin(pid, local)], minlength=len(outside)) > 0
+    fixed = sorted(other.id for other, sees in zip(outside, sees_local) if sees)
     free = [i for i in window]
     while len(fixed) < cfg.min_fixed_keyframes and len(free) > 1:
         fixed.append(free.pop(0))

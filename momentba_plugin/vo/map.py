@@ -149,6 +149,15 @@ class Map:
             return np.zeros(0, int), np.zeros(0, int), np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2, 2))
         return tuple(np.concatenate(a) for a in zip(*parts))
 
+    def point_id_table(self, kfs=None):
+        """Every row of keyframes `kfs` (default: all, in id order) stacked: (position in `kfs` (R,),
+        point id (R,), -1 where none). One table instead of a loop over keyframes."""
+        kfs = self.keyframe_list() if kfs is None else kfs
+        if not kfs:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        sizes = [len(kf.point_id) for kf in kfs]
+        return np.repeat(np.arange(len(kfs)), sizes), np.concatenate([kf.point_id for kf in kfs])
+
     def observation_counts(self) -> np.ndarray:
         """(P,) number of keyframes (kept in the map) observing each point."""
         ids = [kf.point_id[kf.point_id >= 0] for kf in self.keyframes.values()]
@@ -166,35 +175,38 @@ class Map:
         ids = np.unique(np.asarray(ids, np.int64))
         if len(ids) == 0:
             return
-        for kf in self.keyframes.values():
-            kf.point_id[np.isin(kf.point_id, ids)] = -1
+        kfs = self.keyframe_list()
+        _, pid = self.point_id_table(kfs)
+        gone = np.isin(pid, ids)
+        for kf, part in zip(kfs, np.split(gone, np.cumsum([len(k.point_id) for k in kfs])[:-1])):
+            kf.point_id[part] = -1
         self.points.remove(ids)
 
     # ---------------------------------------------------------------------------------- covisibility
     def covisibility(self, kf: Keyframe) -> dict:
         """{keyframe id: number of map points shared with `kf`} for the other keyframes."""
         mine = np.unique(kf.point_id[kf.point_id >= 0])
-        out = {}
-        for other in self.keyframes.values():
-            if other.id != kf.id:
-                n = int(np.isin(other.point_id, mine).sum()) if len(mine) else 0
-                if n:
-                    out[other.id] = n
-        return out
+        if not len(mine):
+            return {}
+        kfs = [other for other in self.keyframes.values() if other.id != kf.id]
+        pos, pid = self.point_id_table(kfs)
+        shared = np.bincount(pos[np.isin(pid, mine)], minlength=len(kfs))
+        return {other.id: int(n) for other, n in zip(kfs, shared) if n}
 
     def update_normals(self, ids: np.ndarray) -> None:
         """Normals of points `ids`: mean unit direction from the observing keyframes' centres."""
         if len(ids) == 0:
             return
+        kfs = self.keyframe_list()
+        pos, pid = self.point_id_table(kfs)
+        idx, ok = self.points.index(pid)
+        ok &= pid >= 0
+        centres = np.stack([kf.centre for kf in kfs]) if kfs else np.zeros((0, 3))
+        d = self.points.xyz[idx[ok]] - centres[pos[ok]]
+        d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
         acc = np.zeros((len(self.points), 3))
-        for kf in self.keyframes.values():
-            idx, ok = self.points.index(kf.point_id)
-            ok &= kf.point_id >= 0
-            if ok.any():
-                d = self.points.xyz[idx[ok]] - kf.centre
-                d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
-                for c in range(3):
-                    acc[:, c] += np.bincount(idx[ok], weights=d[:, c], minlength=len(self.points))
+        for c in range(3):  # keyframe order within each point, as one sum per keyframe would give
+            acc[:, c] = np.bincount(idx[ok], weights=d[:, c], minlength=len(self.points))
         idx, ok = self.points.index(ids)
         n = acc[idx[ok]]
         self.points.normal[idx[ok]] = n / (np.linalg.norm(n, axis=1, keepdims=True) + 1e-12)
