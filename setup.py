@@ -6,17 +6,18 @@
 """
 from setuptools import Extension, setup
 
-#: -O3 with reassociation allowed (vectorised sums) but NaN / inf semantics kept (no -ffinite-math-only,
-#: the kernel detects NaN cells); the kernel picks AVX-512 / AVX2 / SSE2 at load time (target_clones)
-FAST_MATH = ["-O3", "-std=c99", "-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math",
-             "-fassociative-math", "-fno-signed-zeros", "-Wno-psabi"]
+#: -O3, fused multiply-add contraction, no errno and no FP-exception flags from the maths (so that
+#: the selects in the loops vectorise); IEEE semantics otherwise: NaN / inf are detected, and the
+#: exp's rounding shifter must not be reassociated away (no -ffast-math). The kernel is compiled for
+#: AVX-512, AVX2 and SSE2 and picks one at load time (see _fastpeaks.c).
+COMPILE_ARGS = ["-O3", "-std=c99", "-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math", "-Wno-psabi"]
 
 setup(
     ext_modules=[
         Extension(
             "momentba_plugin.covariance._fastpeaks",
             sources=["momentba_plugin/covariance/_fastpeaks.c"],
-            extra_compile_args=FAST_MATH,
+            extra_compile_args=COMPILE_ARGS,
             libraries=["m"],
             optional=True,
         )

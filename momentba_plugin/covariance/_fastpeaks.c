@@ -18,12 +18,12 @@
 #include <stdlib.h>
 #include <string.h>
 
-#if defined(__GNUC__) && !defined(__clang__) && (defined(__x86_64__) || defined(__i386__)) && !defined(MB_NO_CLONES)
-#define MB_CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
-#else
-#define MB_CLONES
+/* x86-64 with GCC or clang: the kernel is compiled three times (AVX-512 with 512-bit vectors, AVX2 +
+ * FMA, baseline SSE2) and mb_covariance picks one on its first call (__builtin_cpu_supports). */
+#if (defined(__GNUC__) || defined(__clang__)) && defined(__x86_64__) && !defined(MB_NO_DISPATCH)
+#define MB_DISPATCH 1
 #endif
-/* helpers are inlined into every clone of mb_covariance, so they get its instruction set */
+/* helpers are inlined into every instance of the kernel, so they get its instruction set */
 #define MB_INLINE static inline __attribute__((always_inline))
 
 /* CovFlag bits (flags.py) */
@@ -33,20 +33,24 @@ enum { MB_LOCATE = 1, MB_MOMENTS = 2 };
 /* layout of the params array */
 enum { P_INV_TAU, P_FLOOR, P_FLAT_SPAN, P_Z_MIN, P_INV2S2, P_CELL, P_EIG_MIN, P_EIG_MAX, P_REL_DEGEN, P_TINY, P_COUNT };
 
-#define MB_MAX_SIDE 1024 /* longest map side the kernel takes (fastpath.py checks it) */
-#define MB_BLOCK 128     /* cells per block of the max pass */
+#define MB_MAX_SIDE 1024 /* longest map side the kernel takes (fastpath.py checks it); a multiple of PAD */
+#define PAD 16           /* rows of the window sums are padded to a multiple of this (one AVX-512 vector) */
+
+static inline int padded(int n) { return (n + PAD - 1) / PAD * PAD; }
 
 int mb_max_side(void) { return MB_MAX_SIDE; }
 int mb_param_count(void) { return P_COUNT; }
 
 /* exp(x) in float32 for x <= 88 (Cephes expf: x = n ln2 + r, |r| <= ln2/2, degree-7 polynomial in
- * r, 2^n through the exponent bits; ~2 ulp). Below -87.3 (where 2^n leaves the normal range) 0.
- * Branch-free so that the loops calling it vectorise. */
+ * r, 2^n through the exponent bits; ~2 ulp). Below -87.33 (where 2^n leaves the normal range) 0.
+ * n = round(x / ln2) by the 1.5 * 2^23 shifter: the low bits of the shifted value are n, and
+ * moved into the exponent field they make 2^n. Branch-free, so the loops calling it vectorise. */
 MB_INLINE float exp_nonpositive(float x)
 {
-    const float lo = -87.33f;
+    const float lo = -87.33f, shifter = 12582912.0f;
     float xc = x < lo ? lo : (x > 88.0f ? 88.0f : x);
-    float n = floorf(xc * 1.44269504088896341f + 0.5f);
+    float t = xc * 1.44269504088896341f + shifter;
+    float n = t - shifter;
     float r = xc - n * 0.693359375f + n * 2.12194440e-4f;
     float p = 1.9875691500e-4f;
     p = p * r + 1.3981999507e-3f;
@@ -55,83 +59,78 @@ MB_INLINE float exp_nonpositive(float x)
     p = p * r + 1.6666665459e-1f;
     p = p * r + 5.0000001201e-1f;
     p = p * r * r + r + 1.0f;
-    union { int32_t i; float f; } scale;
-    scale.i = ((int32_t)n + 127) << 23;
-    return x < lo ? 0.0f : p * scale.f;
+    int32_t bits;
+    memcpy(&bits, &t, sizeof bits);
+    bits = (int32_t)((uint32_t)bits << 23) + 0x3F800000;
+    float scale;
+    memcpy(&scale, &bits, sizeof scale);
+    return x < lo ? 0.0f : p * scale;
 }
 
-/* 16-lane vectors (GCC vector extensions: zmm in the avx512f clone, ymm pairs in the avx2 one):
- * gcc does not vectorise a NaN-aware max/min reduction written as a plain loop. */
-typedef float vf16 __attribute__((vector_size(64)));
-typedef int32_t vi16 __attribute__((vector_size(64)));
-typedef uint8_t vu16 __attribute__((vector_size(16)));
+/* float bits -> int32 with the same order (NaN with the sign bit clear above +inf, with it set below
+ * -inf; -0 as +0), so that max / min / argmax are integer reductions, which vectorise exactly. The
+ * map is an involution on everything but -0. */
+typedef int32_t i32_alias __attribute__((may_alias));
+MB_INLINE int32_t order_key(int32_t b) { return b == INT32_MIN ? 0 : b ^ ((b >> 31) & 0x7FFFFFFF); }
+MB_INLINE float key_value(int32_t k)
+{
+    int32_t b = k ^ ((k >> 31) & 0x7FFFFFFF);
+    float f;
+    memcpy(&f, &b, sizeof f);
+    return f;
+}
 
-MB_INLINE vf16 select16(vi16 m, vf16 a, vf16 b) { return (vf16)((m & (vi16)a) | (~m & (vi16)b)); }
-
-/* Max (first max wins), min and NaN over the valid cells of one map of n cells. Blocks of
- * MB_BLOCK cells are reduced with vector max/min; the first index of the max is then found in the
- * first block that holds it. idx = 0 when every valid cell is -inf or none is valid (numpy's argmax). */
+/* Max (first max wins), min and NaN over the valid cells of one map of n cells: one pass for the
+ * max and min keys, one for the first cell holding the max. A NaN in a valid cell -> nan and the
+ * first such cell (numpy's argmax); idx = 0 when every valid cell is -inf or none is valid (as
+ * peak.argmax_2d gives). */
 typedef struct { float max, min; int64_t idx; int nan; } map_stats;
 
-MB_INLINE map_stats scan_map(const float *c, const uint8_t *v, int64_t n)
+MB_INLINE map_stats scan_map(const float *c, const uint8_t *v, int32_t n)
 {
-    map_stats s = { -INFINITY, INFINITY, 0, 0 };
-    const vf16 ninf = (vf16){ 0 } - INFINITY, pinf = (vf16){ 0 } + INFINITY;
-    int64_t best_block = -1;
-    for (int64_t b0 = 0; b0 < n; b0 += MB_BLOCK) {
-        int64_t len = n - b0 < MB_BLOCK ? n - b0 : MB_BLOCK, i = 0;
-        vf16 vmax = ninf, vmin = pinf;
-        vi16 vnan = (vi16){ 0 };
-        for (; i + 16 <= len; i += 16) {
-            vf16 x;
-            memcpy(&x, c + b0 + i, sizeof x);
-            vf16 lo = x, hi = x;
-            if (v) {
-                vu16 m8;
-                memcpy(&m8, v + b0 + i, sizeof m8);
-                vi16 m = __builtin_convertvector(m8, vi16) != 0;
-                hi = select16(m, x, ninf);
-                lo = select16(m, x, pinf);
-            }
-            vmax = select16(hi > vmax, hi, vmax);
-            vmin = select16(lo < vmin, lo, vmin);
-            vnan |= hi != hi;
+    const i32_alias *cb = (const i32_alias *)c;
+    int32_t kmax = INT32_MIN, kmin = INT32_MAX;
+    if (v) {
+        for (int32_t i = 0; i < n; i++) {
+            int32_t k = order_key(cb[i]), m = -(int32_t)(v[i] != 0); /* m: all ones on valid cells */
+            int32_t hi = (k & m) | (INT32_MIN & ~m), lo = (k & m) | (INT32_MAX & ~m);
+            kmax = hi > kmax ? hi : kmax;
+            kmin = lo < kmin ? lo : kmin;
         }
-        float bmax = -INFINITY, bmin = INFINITY;
-        int bnan = 0;
-        for (int k = 0; k < 16; k++) {
-            bmax = vmax[k] > bmax ? vmax[k] : bmax;
-            bmin = vmin[k] < bmin ? vmin[k] : bmin;
-            bnan |= vnan[k] != 0;
-        }
-        for (; i < len; i++) {
-            int ok = !v || v[b0 + i];
-            float x = c[b0 + i], hi = ok ? x : -INFINITY, lo = ok ? x : INFINITY;
-            bmax = hi > bmax ? hi : bmax;
-            bmin = lo < bmin ? lo : bmin;
-            bnan |= hi != hi;
-        }
-        s.nan |= bnan;
-        s.min = bmin < s.min ? bmin : s.min;
-        if (bmax > s.max) {
-            s.max = bmax;
-            best_block = b0;
+    } else {
+        for (int32_t i = 0; i < n; i++) {
+            int32_t k = order_key(cb[i]);
+            kmax = k > kmax ? k : kmax;
+            kmin = k < kmin ? k : kmin;
         }
     }
-    if (s.nan) { /* rare: the first valid NaN wins (numpy's argmax) */
-        for (int64_t i = 0; i < n; i++)
+    const int32_t key_pinf = order_key(0x7F800000), key_ninf = order_key((int32_t)0xFF800000);
+    map_stats s = { -INFINITY, key_value(kmin), 0, kmax > key_pinf || kmin < key_ninf };
+    if (s.nan) { /* rare: the first valid NaN wins */
+        for (int32_t i = 0; i < n; i++)
             if ((!v || v[i]) && c[i] != c[i]) {
                 s.idx = i;
                 s.max = c[i];
                 break;
             }
-    } else if (best_block >= 0) {
-        for (int64_t i = best_block; i < n; i++)
-            if ((!v || v[i]) && c[i] == s.max) {
-                s.idx = i;
-                break;
-            }
+        return s;
     }
+    if (kmax <= key_ninf) /* all valid cells -inf, or none valid */
+        return s;
+    s.max = key_value(kmax);
+    int32_t first = n; /* invalid cells never hold kmax: their key is below every valid one */
+    if (v) {
+        for (int32_t i = 0; i < n; i++) {
+            int32_t at = (v[i] && order_key(cb[i]) == kmax) ? i : n;
+            first = at < first ? at : first;
+        }
+    } else {
+        for (int32_t i = 0; i < n; i++) {
+            int32_t at = order_key(cb[i]) == kmax ? i : n;
+            first = at < first ? at : first;
+        }
+    }
+    s.idx = first;
     return s;
 }
 
@@ -175,16 +174,16 @@ MB_INLINE int subpixel_offset(const float *c, const uint8_t *v, int H, int W, in
 }
 
 /* Window factors along one axis (moments.py's window_basis): g = exp((d_near^2 - d^2) inv2s2),
- * d = (i - m) cell, rows (g, g d, g d^2) into out[0..2][0..n). */
+ * d = (i - m) cell, rows (g, g d, g d^2) into out[0..2][0..n), 0 from n to the next multiple of PAD. */
 MB_INLINE void window_axis(double m, int n, double cell, double inv2s2, float out[3][MB_MAX_SIDE])
 {
     double near = nearbyint(m); /* round half to even, as torch.round */
     near = near < 0.0 ? 0.0 : (near > n - 1 ? n - 1 : near);
     double dn = (near - m) * cell;
     float base = (float)(dn * dn * inv2s2), mf = (float)m, cf = (float)cell, k = (float)inv2s2;
-    for (int i = 0; i < n; i++) {
+    for (int i = 0; i < padded(n); i++) {
         float d = ((float)i - mf) * cf;
-        float g = exp_nonpositive(base - d * d * k);
+        float g = i < n ? exp_nonpositive(base - d * d * k) : 0.0f;
         out[0][i] = g;
         out[1][i] = g * d;
         out[2][i] = g * d * d;
@@ -193,33 +192,40 @@ MB_INLINE void window_axis(double m, int n, double cell, double inv2s2, float ou
 
 /* M[a][b] = sum_y gy[a][y] sum_x E[y][x] gx[b][x], E = exp(max(C inv_tau + shift, floor)) on valid
  * cells, 0 elsewhere; broken maps (NaN / empty) use E = 1 on valid cells, as moments.py does after
- * zeroing them. e_buf: scratch of H*W floats. */
-MB_INLINE void window_moment_sums(const float *c, const uint8_t *v, int H, int W, float inv_tau, float shift,
-                               float floor_, int broken, float gx[3][MB_MAX_SIDE], float gy[3][MB_MAX_SIDE],
-                               float *e_buf, double M[3][3])
+ * zeroing them. e_buf: scratch of H*W + PAD floats; gx zero from W up to padded(W). */
+MB_INLINE void window_moment_sums(const float *restrict c, const uint8_t *restrict v, int H, int W, float inv_tau,
+                                  float shift, float floor_, int broken, float gx[3][MB_MAX_SIDE],
+                                  float gy[3][MB_MAX_SIDE], float *restrict e_buf, double M[3][3])
 {
-    int64_t n = (int64_t)H * W;
+    const int32_t n = H * W;
     if (broken) {
-        for (int64_t i = 0; i < n; i++)
+        for (int32_t i = 0; i < n; i++)
             e_buf[i] = (!v || v[i]) ? 1.0f : 0.0f;
     } else if (v) {
-        for (int64_t i = 0; i < n; i++) {
+        for (int32_t i = 0; i < n; i++) {
             float l = c[i] * inv_tau + shift;
             float e = exp_nonpositive(l < floor_ ? floor_ : l);
             e_buf[i] = v[i] ? e : 0.0f;
         }
     } else {
-        for (int64_t i = 0; i < n; i++) {
+        for (int32_t i = 0; i < n; i++) {
             float l = c[i] * inv_tau + shift;
             e_buf[i] = exp_nonpositive(l < floor_ ? floor_ : l);
         }
     }
-    float col[3][MB_MAX_SIDE]; /* col[a][x] = sum_y gy[a][y] E[y][x] */
-    memset(col, 0, sizeof(float) * 3 * MB_MAX_SIDE);
+    for (int i = 0; i < PAD; i++) /* the last row's padded tail reads these */
+        e_buf[n + i] = 0.0f;
+    /* col[a][x] = sum_y gy[a][y] E[y][x] over padded rows: a row's tail (x >= W) reads the next
+     * row's cells, which meet gx = 0 below */
+    const int Wp = padded(W);
+    float col[3][MB_MAX_SIDE];
+    for (int a = 0; a < 3; a++)
+        for (int x = 0; x < Wp; x++)
+            col[a][x] = 0.0f;
     for (int y = 0; y < H; y++) {
-        const float *er = e_buf + (int64_t)y * W;
+        const float *restrict er = e_buf + (int64_t)y * W;
         float g0 = gy[0][y], g1 = gy[1][y], g2 = gy[2][y];
-        for (int x = 0; x < W; x++) {
+        for (int x = 0; x < Wp; x++) {
             col[0][x] += g0 * er[x];
             col[1][x] += g1 * er[x];
             col[2][x] += g2 * er[x];
@@ -227,10 +233,14 @@ MB_INLINE void window_moment_sums(const float *c, const uint8_t *v, int H, int W
     }
     for (int a = 0; a < 3; a++)
         for (int b = 0; b < 3; b++) {
-            float acc = 0.0f;
-            for (int x = 0; x < W; x++)
-                acc += col[a][x] * gx[b][x];
-            M[a][b] = acc;
+            float acc[PAD] = { 0 }; /* PAD partial sums: a vector accumulator */
+            for (int x0 = 0; x0 < Wp; x0 += PAD)
+                for (int j = 0; j < PAD; j++)
+                    acc[j] += col[a][x0 + j] * gx[b][x0 + j];
+            double sum = 0.0;
+            for (int j = 0; j < PAD; j++)
+                sum += acc[j];
+            M[a][b] = sum;
         }
 }
 
@@ -259,15 +269,13 @@ MB_INLINE void clamp_eigenvalues(double a, double b, double c, const double *p, 
     eig[1] = (float)f2;
 }
 
-/* Maps [0, n) of C (n, H, W) float32 row-major, valid (n, H, W) bytes or NULL. mode: MB_LOCATE
- * and/or MB_MOMENTS. mu (n, 2): written with MB_LOCATE, read otherwise. With MB_LOCATE: peak (n),
- * peak_flags (n, BORDER_PEAK). With MB_MOMENTS: Sigma, raw (n, 4), eig, mean_offset (n, 2),
- * flags (n; FLAT NAN EMPTY UNDERFLOW CLAMPED_MAX). params: see the P_ enum. Outputs a mode does not
- * write may be NULL. Returns 0; -1 when H or W is outside [1, MB_MAX_SIDE], -2 when out of memory. */
-MB_CLONES
-int mb_covariance(const float *C, const uint8_t *valid, int64_t n, int32_t H, int32_t W, int32_t mode,
-                  const double *params, float *mu, float *peak, int32_t *peak_flags, float *Sigma,
-                  float *eig, float *raw, float *mean_offset, int32_t *flags)
+/* The kernel on maps [0, n): see mb_covariance. */
+#define MB_ARGS const float *C, const uint8_t *valid, int64_t n, int32_t H, int32_t W, int32_t mode, \
+    const double *params, float *mu, float *peak, int32_t *peak_flags, float *Sigma, float *eig, float *raw, \
+    float *mean_offset, int32_t *flags
+#define MB_PASS C, valid, n, H, W, mode, params, mu, peak, peak_flags, Sigma, eig, raw, mean_offset, flags
+
+MB_INLINE int covariance_body(MB_ARGS)
 {
     if (H > MB_MAX_SIDE || W > MB_MAX_SIDE || H < 1 || W < 1)
         return -1;
@@ -275,13 +283,13 @@ int mb_covariance(const float *C, const uint8_t *valid, int64_t n, int32_t H, in
     const float inv_tau = (float)params[P_INV_TAU], floor_ = (float)params[P_FLOOR];
     const float flat_span = (float)params[P_FLAT_SPAN];
     float gx[3][MB_MAX_SIDE], gy[3][MB_MAX_SIDE];
-    float *e_buf = (mode & MB_MOMENTS) ? malloc(sizeof(float) * cells) : NULL; /* E of one map */
+    float *e_buf = (mode & MB_MOMENTS) ? malloc(sizeof(float) * (cells + PAD)) : NULL; /* E of one map */
     if ((mode & MB_MOMENTS) && !e_buf)
         return -2;
     for (int64_t k = 0; k < n; k++) {
         const float *c = C + k * cells;
         const uint8_t *v = valid ? valid + k * cells : NULL;
-        map_stats s = scan_map(c, v, cells);
+        map_stats s = scan_map(c, v, (int32_t)cells);
         if (mode & MB_LOCATE) {
             double off[2];
             int border = subpixel_offset(c, v, H, W, s.idx, off);
@@ -324,4 +332,52 @@ int mb_covariance(const float *C, const uint8_t *valid, int64_t n, int32_t H, in
     }
     free(e_buf);
     return 0;
+}
+
+#ifdef MB_DISPATCH
+__attribute__((target("arch=x86-64-v4,prefer-vector-width=512"))) static int covariance_avx512(MB_ARGS)
+{
+    return covariance_body(MB_PASS);
+}
+__attribute__((target("arch=x86-64-v3"))) static int covariance_avx2(MB_ARGS) { return covariance_body(MB_PASS); }
+static int covariance_sse2(MB_ARGS) { return covariance_body(MB_PASS); }
+
+typedef int (*covariance_fn)(MB_ARGS);
+static covariance_fn pick_instance(void)
+{
+    __builtin_cpu_init();
+    if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512dq") &&
+        __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") &&
+        __builtin_cpu_supports("bmi2"))
+        return covariance_avx512;
+    if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") && __builtin_cpu_supports("bmi2"))
+        return covariance_avx2;
+    return covariance_sse2;
+}
+
+static covariance_fn instance;
+__attribute__((constructor)) static void choose_instance(void) { instance = pick_instance(); }
+
+/* which instance runs here: 3 AVX-512, 2 AVX2, 1 SSE2 (for the benchmark's header) */
+int mb_instance(void)
+{
+    return instance == covariance_avx512 ? 3 : (instance == covariance_avx2 ? 2 : 1);
+}
+#else
+int mb_instance(void) { return 0; }
+#endif
+
+/* Maps [0, n) of C (n, H, W) float32 row-major, valid (n, H, W) bytes or NULL. mode: MB_LOCATE
+ * and/or MB_MOMENTS. mu (n, 2): written with MB_LOCATE, read otherwise. With MB_LOCATE: peak (n),
+ * peak_flags (n, BORDER_PEAK). With MB_MOMENTS: Sigma, raw (n, 4), eig, mean_offset (n, 2),
+ * flags (n; FLAT NAN EMPTY UNDERFLOW CLAMPED_MAX). params: see the P_ enum. Outputs a mode does not
+ * write may be NULL. Returns 0; -1 when H or W is outside [1, MB_MAX_SIDE], -2 when out of memory.
+ * Thread-safe (the caller runs disjoint ranges of maps on several threads). */
+int mb_covariance(MB_ARGS)
+{
+#ifdef MB_DISPATCH
+    return instance(MB_PASS);
+#else
+    return covariance_body(MB_PASS);
+#endif
 }
