@@ -15,6 +15,7 @@ detector, coarse-to-fine search, validity gates, covariance eigenvalues clamped 
 2. On HELD-OUT data — other synthetic scenes and seed (office, warehouse, boxes, street; seed 2), the
    TartanAir hospital clip (depth + poses, 2x --frames frames) and HPatches v_graffiti (homography
    truth; keypoints of image 1 tracked into images 2 and 3 from a prediction = truth + uniform +-6 px)
+   and the same clip sampled over its whole length (every 8th pair, 24 pairs)
    — over the 'valid' tracks: NEES mean / median, the fraction inside the 95% ellipse (chi^2_2 5.991;
    target 0.95 +- 0.03), the DAC check (10 equal-count bins by lambda_max: RMS error along the major
    axis vs predicted sqrt(mean lambda_max), Spearman >= 0.9), and on 'edge' texture the error variance
@@ -22,6 +23,8 @@ detector, coarse-to-fine search, validity gates, covariance eigenvalues clamped 
 3. Gross errors (> 5 px): their share among all tracks with truth and among all valid ones, truth
    inside the window or not (what the tracker's gates let through); the coverage of every valid
    track, and of the valid tracks within 5 px (sub-pixel over-confidence vs gross mismatches).
+4. Calibrated on the domain: tau fitted on one part of a real data set (TartanAir frames 0-47; HPatches
+   1->2) and applied to another part (TartanAir pairs from frame 60 on; HPatches 1->3).
 Prints markdown tables.
 """
 from __future__ import annotations
@@ -50,6 +53,9 @@ TRAIN = ["synthetic:room:{n}:1", "synthetic:corridor:{n}:1"]
 HELD_OUT = ["synthetic:office:{n}:2", "synthetic:warehouse:{n}:2", "synthetic:boxes:{n}:2", "synthetic:street:{n}:2"]
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 KINDS = ("anisotropic", "isotropic", "constant", "structure")
+#: the TartanAir clip sampled over its whole length: pairs (i, i+1) for i = 0, 8, 16, ... (24 pairs)
+TARTANAIR_SPREAD = "TartanAir hospital P000, 24 pairs over the clip"
+TARTANAIR_SPREAD_STRIDE = 8
 INLIER_PX = 3.0
 GROSS_PX = 5.0
 
@@ -161,8 +167,10 @@ def evaluate_tracker(kind: str, args, options: dict) -> dict:
     datasets = {"train (synthetic room, corridor)": train,
                 "held-out synthetic (office, warehouse, boxes, street)": synthetic_samples(tracker, HELD_OUT, args.frames)}
     if (DATA / "tartanair_hospital_P000").is_dir():
-        datasets["TartanAir hospital P000"] = sequence_samples(load_sequence(str(DATA / "tartanair_hospital_P000")),
-                                                               tracker, max_frames=2 * args.frames)
+        tartanair = load_sequence(str(DATA / "tartanair_hospital_P000"))
+        datasets["TartanAir hospital P000"] = sequence_samples(tartanair, tracker, max_frames=2 * args.frames)
+        datasets[TARTANAIR_SPREAD] = sequence_samples(tartanair, tracker, max_frames=len(tartanair),
+                                                      stride=TARTANAIR_SPREAD_STRIDE)
     if (DATA / "hpatches_v_graffiti").is_dir():
         for k in (2, 3):
             datasets[f"HPatches v_graffiti 1-{k}"] = hpatches_samples(tracker, DATA / "hpatches_v_graffiti", k)
@@ -176,10 +184,43 @@ def evaluate_tracker(kind: str, args, options: dict) -> dict:
                           for label, t in (("tracker's" if given_tau else "shipped", shipped_tau), ("fit on valid", taus["valid"]),
                                            ("fit on inliers", taus["inliers"]))}
         gross[name] = gross_errors(s, models["anisotropic"], peaks)
-    return {"shipped_tau": shipped_tau, "tau_by_population": taus, "fitted": fits, "tau_source":
+    domain = domain_calibration(tracker, datasets)
+    return {"shipped_tau": shipped_tau, "tau_by_population": taus, "fitted": fits, "domain": domain, "tau_source":
             "--calibration" if given_tau is not None else f"fit on the training scenes, '{args.population}' population",
             "eig_min": tracker.covariance.eig_min, "eig_max": tracker.covariance.eig_max, "results": results,
             "tau_choice_in95": tau_rows, "gross": gross}
+
+
+def domain_calibration(tracker, datasets: dict) -> list:
+    """tau fitted (valid population, mean NEES 2) on one part of a real data set and applied to another
+    part of it: TartanAir pairs of frames 0-47 -> the spread pairs from frame 60 on; HPatches 1->2 ->
+    1->3. What a user who calibrates on their own data gets. Rows: {fit, eval, tau, n, nees_mean,
+    nees_median, in95, dac_spearman}."""
+    parts = {}
+    if TARTANAIR_SPREAD in datasets:
+        tartanair = load_sequence(str(DATA / "tartanair_hospital_P000"))
+        spread = datasets[TARTANAIR_SPREAD]
+        later = np.array([int(src.rsplit(":", 1)[1]) >= 60 for src in spread.meta["source"]])
+        parts["TartanAir frames 0-47 (24 pairs)"] = (
+            sequence_samples(tartanair, tracker, max_frames=48, stride=2),
+            [("TartanAir pairs from frame 60 on", spread.select(later))])
+    if "HPatches v_graffiti 1-2" in datasets:
+        parts["HPatches v_graffiti 1-2"] = (datasets["HPatches v_graffiti 1-2"],
+                                            [("HPatches v_graffiti 1-3", datasets["HPatches v_graffiti 1-3"])])
+    rows = []
+    for fit_name, (fit_samples, targets) in parts.items():
+        with torch.inference_mode():
+            fit_peaks = locate_peaks(fit_samples.response, fit_samples.valid)
+        fit, _ = fit_population(fit_samples, lambda t: replace(tracker.covariance, tau=t), "valid", INLIER_PX,
+                                match_errors(fit_samples, fit_peaks))
+        model = replace(tracker.covariance, tau=fit.tau)
+        for eval_name, s in [(fit_name + " (fit data)", fit_samples), *targets]:
+            with torch.inference_mode():
+                peaks = locate_peaks(s.response, s.valid)
+            q = quality(s, model, peaks, population(s, match_errors(s, peaks), "valid", INLIER_PX))
+            rows.append({"fit": fit_name, "eval": eval_name, "tau": fit.tau,
+                         **{k: q[k] for k in ("n", "nees_mean", "nees_median", "in95", "dac_spearman")}})
+    return rows
 
 
 def markdown_table(title: str, header, rows) -> None:
@@ -214,6 +255,12 @@ def print_tables(report: dict) -> None:
                    ["tracker", "data", *KINDS],
                    [(kind, name, *(f"{per[k]['in95']:.3f} / {per[k]['dac_spearman']:.2f}" for k in KINDS))
                     for kind, name, per in per_dataset(report)])
+    markdown_table("Calibrated on the domain: tau fitted (valid tracks, mean NEES 2) on one part of a real data set, "
+                   "applied to another (anisotropic)",
+                   ["tracker", "tau fitted on", "evaluated on", "tau", "n", "NEES mean", "NEES median", "in 95% ellipse",
+                    "DAC Spearman"],
+                   [(kind, r["fit"], r["eval"], f"{r['tau']:.4g}", r["n"], f"{r['nees_mean']:.3g}", f"{r['nees_median']:.3g}",
+                     f"{r['in95']:.3f}", f"{r['dac_spearman']:.3f}") for kind, rep in report.items() for r in rep["domain"]])
     markdown_table("DAC bins (anisotropic): predicted sigma_max (px) -> measured RMS error along the major axis (px)",
                    ["tracker", "data", "predicted", "measured"],
                    [(kind, name, " ".join(f"{v:.2f}" for v in r["dac_pred_sigma"]), " ".join(f"{v:.2f}" for v in r["dac_rms_error"]))

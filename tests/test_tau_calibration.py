@@ -129,6 +129,23 @@ def calibrated(tmp_path_factory):
     return out
 
 
+def test_sequence_samples_take_the_pairs_start_and_stride_name():
+    from momentba_plugin.errors import DatasetError
+
+    tracker = SimilarityTracker("ncc", 40)
+    seq = load_sequence("synthetic:room:7:3")
+    s = sequence_samples(seq, tracker, max_frames=6, start=1, stride=3)  # frames 1..6: pairs (1, 2) and (4, 5)
+    assert set(s.meta["source"]) == {f"{seq.name}:1", f"{seq.name}:4"}
+    every = sequence_samples(seq, tracker, max_frames=3, start=4)  # pairs (4, 5), (5, 6)
+    assert set(every.meta["source"]) == {f"{seq.name}:4", f"{seq.name}:5"}
+    mine = every.meta["source"] == f"{seq.name}:4"
+    np.testing.assert_array_equal(every.truth[mine], s.truth[s.meta["source"] == f"{seq.name}:4"])
+    with pytest.raises(DatasetError, match="no frame pair"):
+        sequence_samples(seq, tracker, max_frames=5, start=6)
+    with pytest.raises(ConfigError, match="stride"):
+        sequence_samples(seq, tracker, max_frames=5, stride=0)
+
+
 def test_calibrate_writes_a_vo_config_the_tracker_loads(calibrated):
     cfg = load_config(calibrated)
     assert cfg.frontend.kind == "ncc" and cfg.frontend.covariance == "anisotropic"

@@ -56,7 +56,10 @@ def add_arguments(parser):
     parser.add_argument("--sigma-w", type=float, default=None, help="window std, px (default: the tracker's, 15)")
     parser.add_argument("--eig-min", type=float, default=None, help="px^2 (default: the tracker's, 0.25)")
     parser.add_argument("--eig-max", type=float, default=None, help="px^2 (default: the tracker's, 100)")
-    parser.add_argument("--max-frames", type=int, default=10, help="frames per sequence (default 10)")
+    parser.add_argument("--max-frames", type=int, default=10, help="frames per sequence from --start (default 10)")
+    parser.add_argument("--start", type=int, default=0, help="first frame used (default 0)")
+    parser.add_argument("--stride", type=int, default=1,
+                        help="frames between the pairs (i, i+1) used (default 1: every consecutive pair)")
     parser.add_argument("--features", type=int, default=400, help="keypoints per frame (default 400)")
     parser.add_argument("--out", default="tau.yaml", help="VO config YAML to write (default tau.yaml)")
 
@@ -83,24 +86,30 @@ def track_samples(tracker, image_a, image_b, kps, truth, *, predicted=None, labe
     return Samples(response, valid, truth_cells, meta)
 
 
-def sequence_samples(sequence, tracker, *, max_frames: int, progress=False):
-    """`track_samples` of consecutive frame pairs of the first max_frames frames of a sequence with
-    depth and ground-truth poses (DatasetError otherwise); labels from the sequence's label images."""
+def sequence_samples(sequence, tracker, *, max_frames: int, start: int = 0, stride: int = 1, progress=False):
+    """`track_samples` of frame pairs (i, i+1) of a sequence with depth and ground-truth poses
+    (DatasetError otherwise), for i = start, start + stride, ... within the max_frames frames from
+    `start`; labels from the sequence's label images. stride 1: every consecutive pair."""
     import numpy as np
     from tqdm import tqdm
 
     from momentba_plugin.commands.covstats import patch_label
     from momentba_plugin.covariance.calibration import Samples
-    from momentba_plugin.errors import DatasetError
+    from momentba_plugin.errors import ConfigError, DatasetError
     from momentba_plugin.geometry.correspondence import true_correspondences
 
-    n = min(len(sequence), int(max_frames))
-    if n < 2:
-        raise DatasetError(f"sequence '{sequence.name}': need at least 2 frames, got {n}")
+    if start < 0 or stride < 1:
+        raise ConfigError(f"frame pairs: expected start >= 0 and stride >= 1, got start {start}, stride {stride}")
+    stop = min(len(sequence), start + int(max_frames))
+    firsts = range(start, stop - 1, stride)
+    if not len(firsts):
+        raise DatasetError(f"sequence '{sequence.name}': no frame pair in frames {start}..{stop - 1} "
+                           f"({len(sequence)} frames); need at least 2")
     gt = sequence.groundtruth
     parts = []
-    prev = sequence[0]
-    for i in tqdm(range(n - 1), desc=f"tracking {sequence.name}", disable=not progress, leave=False):
+    cur = None
+    for i in tqdm(firsts, desc=f"tracking {sequence.name}", disable=not progress, leave=False):
+        prev = cur if cur is not None and stride == 1 else sequence[i]  # consecutive pairs share a frame
         cur = sequence[i + 1]
         if gt is None or prev.depth is None or not (np.isfinite(gt[i]).all() and np.isfinite(gt[i + 1]).all()):
             raise DatasetError(f"sequence '{sequence.name}': frames {i}, {i + 1} lack depth or a ground-truth pose; "
@@ -112,9 +121,8 @@ def sequence_samples(sequence, tracker, *, max_frames: int, progress=False):
         if len(kps):
             parts.append(track_samples(tracker, prev.image, cur.image, kps, uv[visible], labels=labels,
                                        source=f"{sequence.name}:{i}"))
-        prev = cur
     if not parts:
-        raise DatasetError(f"sequence '{sequence.name}': no keypoint with a visible true position in {n} frames")
+        raise DatasetError(f"sequence '{sequence.name}': no keypoint with a visible true position in {len(firsts)} frame pairs")
     return Samples.concat(parts)
 
 
@@ -168,8 +176,8 @@ def run(args) -> int:
     tracker = SimilarityTracker(args.tracker, num_features=args.features, covariance=args.covariance, **options)
     torch.set_num_threads(tracker.options.threads)  # the fits below, as the tracker: 2 threads on a busy machine are 10x slower
     base = tracker.covariance  # the tracker's covariance step; only tau changes below
-    samples = Samples.concat([sequence_samples(load_sequence(s), tracker, max_frames=args.max_frames,
-                                               progress=not args.quiet) for s in args.sequences])
+    samples = Samples.concat([sequence_samples(load_sequence(s), tracker, max_frames=args.max_frames, start=args.start,
+                                               stride=args.stride, progress=not args.quiet) for s in args.sequences])
     with torch.inference_mode():
         peaks = locate_peaks(samples.response, samples.valid)
     e = match_errors(samples, peaks)
@@ -199,6 +207,7 @@ def run(args) -> int:
               "population": args.population, "inlier_px": args.inlier_px, "populations": populations,
               "tracks": len(samples), "tracker_valid": int(samples.meta["tracker_valid"].sum()),
               "sigma_w_sensitivity": sensitivity, "sequences": list(args.sequences), "max_frames": args.max_frames,
+              "start": args.start, "stride": args.stride,
               "features": args.features, "tracker_options": tracker_options}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
