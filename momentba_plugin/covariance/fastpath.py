@@ -96,6 +96,11 @@ def _load():
     return fn
 
 
+def built() -> bool:
+    """True when the compiled kernel is built and loads (whatever MOMENTBA_NO_FASTPATH says)."""
+    return _kernel() is not None
+
+
 def available() -> bool:
     """True when the compiled kernel is built, loads, and MOMENTBA_NO_FASTPATH is not set to 1."""
     return os.environ.get(ENV_DISABLE, "") != "1" and _kernel() is not None

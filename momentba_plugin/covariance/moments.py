@@ -180,7 +180,7 @@ def window_moments(
     res = MomentResult(Sigma=Sigma, eigvals=eig, raw=raw, mean_offset=moments[:, 1:4:2], flags=flags)
 
     if want_entropy or want_P:
-        count = (valid.reshape(N, -1).sum(1).to(dtype) if valid is not None else torch.full_like(Z, H * W)).clamp(min=1.0)
+        count = (valid.flatten(1).sum(1).to(dtype) if valid is not None else torch.full_like(Z, H * W)).clamp(min=1.0)
     if want_entropy:
         # H = log Z - sum P log w, log w = logits + log g_x + log g_y  (all unnormalised, shifted)
         EA = E * torch.where(E > 0, logits, torch.zeros_like(logits))
@@ -292,7 +292,7 @@ def flat_maps(C: torch.Tensor, cmax: torch.Tensor, valid: torch.Tensor | None, t
     probe = C.detach()[:, ::s, ::s]
     if valid is not None:
         probe = torch.where(valid[:, ::s, ::s], probe, cmax[:, None, None])
-    maybe = (cmax - probe.reshape(N, -1).amin(1)) <= 1e-3 * tau
+    maybe = (cmax - probe.flatten(1).amin(1)) <= 1e-3 * tau
     flat = torch.zeros_like(maybe)
     if bool(maybe.any()):
         rows = maybe.nonzero()[:, 0]

@@ -44,8 +44,8 @@ def flat_argmax(C: torch.Tensor) -> torch.Tensor:
     C = C.detach()
     N = C.shape[0]
     if C.device.type == "cpu" and C.dtype in (torch.float32, torch.float64) and N and C[0].numel():
-        return torch.from_numpy(np.argmax(C.reshape(N, -1).numpy(), axis=1))
-    return C.reshape(N, -1).argmax(1)
+        return torch.from_numpy(np.argmax(C.flatten(1).numpy(), axis=1))
+    return C.flatten(1).argmax(1)
 
 
 def argmax_2d(C: torch.Tensor, valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -60,9 +60,9 @@ def argmax_2d(C: torch.Tensor, valid: torch.Tensor | None = None) -> tuple[torch
     N = C.shape[0]
     C = C.detach()
     idx = flat_argmax(C)
-    peak = C.reshape(N, -1).gather(1, idx[:, None])[:, 0]
+    peak = C.flatten(1).gather(1, idx[:, None])[:, 0]
     if valid is not None and N:
-        redo = ~valid.reshape(N, -1).gather(1, idx[:, None])[:, 0]
+        redo = ~valid.flatten(1).gather(1, idx[:, None])[:, 0]
         if bool(redo.any()):
             rows = redo.nonzero()[:, 0]
             masked = torch.where(valid[rows], C[rows], float("-inf")).reshape(len(rows), -1)
@@ -85,9 +85,9 @@ def subpixel_offset(C: torch.Tensor, idx: torch.Tensor,
     border = ~((ij > 0) & (ij < last)).all(1)  # also every map narrower than 3 cells
     centre = torch.minimum(ij.clamp(min=1), (last - 1).clamp(min=1))
     flat_idx = ((centre[:, 1] * W + centre[:, 0])[:, None] + _neighbour_offsets(W, C.device)).clamp(0, H * W - 1)
-    f = torch.gather(C.reshape(N, -1), 1, flat_idx)  # (N, 9) row-major 3x3
+    f = torch.gather(C.flatten(1), 1, flat_idx)  # (N, 9) row-major 3x3
     if valid is not None:
-        border |= ~torch.gather(valid.reshape(N, -1), 1, flat_idx).all(1)
+        border |= ~torch.gather(valid.flatten(1), 1, flat_idx).all(1)
     border |= ~torch.isfinite(f.sum(1))  # a NaN / inf among the nine
     f = f.masked_fill(border[:, None], 0.0)
 
