@@ -39,6 +39,7 @@ class Segments:
         else:
             self.starts = np.zeros(0, dtype=np.int64)
             self.present = np.zeros(0, dtype=np.int64)
+        self.ends = np.r_[self.starts[1:], self.take.size]
 
     def gram(self, Jh: np.ndarray, Jg: np.ndarray, e: np.ndarray):
         """Per group ``sum_o Jh^T Jh`` and ``Jg^T e`` by one BLAS product per group (a loop over
@@ -47,8 +48,7 @@ class Segments:
         H, g = np.zeros((self.n, d, d)), np.zeros((self.n, d))
         take = slice(None) if self.identity else self.take
         Hs, Gs, es = Jh[:, :, take], (Jh if Jg is Jh else Jg)[:, :, take], e[:, take]
-        ends = np.r_[self.starts[1:], Hs.shape[2]]
-        for gid, a, b in zip(self.present, self.starts, ends):
+        for gid, a, b in zip(self.present, self.starts, self.ends):
             A0, A1 = Hs[0, :, a:b], Hs[1, :, a:b]
             H[gid] = A0 @ A0.T + A1 @ A1.T
             g[gid] = Gs[0, :, a:b] @ es[0, a:b] + Gs[1, :, a:b] @ es[1, a:b]
@@ -249,8 +249,11 @@ class ReducedSystem:
             return
         Lb = np.ascontiguousarray(self.Linv[s.fp[s.cross]].transpose(1, 2, 0))  # (3, 3, B): Lb[b, m]
         Hcp = ne.Hcp
-        # G^T blocks L^-1 Hcp^T, (3, 6, B)
-        Gt_obs = Lb[:, 0, None] * Hcp[None, :, 0] + Lb[:, 1, None] * Hcp[None, :, 1] + Lb[:, 2, None] * Hcp[None, :, 2]
+        # G^T blocks L^-1 Hcp^T, (3, 6, B); L^-1 is lower triangular, so row i sums over k <= i only
+        Gt_obs = np.empty((3,) + Hcp.shape[:1] + Hcp.shape[2:])
+        Gt_obs[0] = Lb[0, 0] * Hcp[:, 0]
+        Gt_obs[1] = Lb[1, 0] * Hcp[:, 0] + Lb[1, 1] * Hcp[:, 1]
+        Gt_obs[2] = Lb[2, 0] * Hcp[:, 0] + Lb[2, 1] * Hcp[:, 1] + Lb[2, 2] * Hcp[:, 2]
         S = np.zeros((6 * F, 6 * F))
         for ch in s.chunks:              # S -= G G^T, one BLAS product per chunk (camera band)
             Gc = np.zeros(18 * len(ch.points) * ch.n_cams)
