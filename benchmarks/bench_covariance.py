@@ -2,8 +2,12 @@
 
     .venv/bin/python benchmarks/bench_covariance.py [--threads 2] [--repeats 7] [--keep-heap] [--breakdown] [--profile]
 
-Prints the machine load (`os.getloadavg`) and a markdown table: per call the best of `repeats`
-timings (each the mean of a few calls) and the median, and covariances per second; two kinds of
+Prints the machine load (`os.getloadavg`) and two markdown tables. The first sets the compiled fast
+path (covariance/_fastpeaks.c) against the torch path (MOMENTBA_NO_FASTPATH=1) for the full step
+on NCC maps: 1000 and 10000 maps, without and with the border mask, 1 and 2 threads, the two
+timed alternately in the same run. The second: per call the best of `repeats`
+timings (each the mean of a few calls) and the median, and covariances per second (the default
+path: the fast one where it is built); two kinds of
 41x41 maps: smooth synthetic peaks (values >= -0.4) and NCC maps of a white-noise image pair (values
 down to -1, so exp(C/tau) reaches the subnormal range without the logit floor). --breakdown times
 each stage of the full step on its own (N = 1000), to show where the time goes. --keep-heap applies
@@ -14,15 +18,17 @@ blocks stay in the heap, so new buffers do not page-fault), to time the step as 
 from __future__ import annotations
 
 import argparse
+import ctypes
+import math
 import os
 import time
 
 import numpy as np
 import torch
 
-from momentba_plugin.covariance import clamp_eigenvalues, covariance_from_response, moment_covariance
+from momentba_plugin.covariance import clamp_eigenvalues, covariance_from_response, fastpath, moment_covariance
 from momentba_plugin.covariance.model import locate_peaks, make_covariance
-from momentba_plugin.covariance.moments import flat_maps, logit_floor, window_basis
+from momentba_plugin.covariance.moments import flat_maps, kernel_params, logit_floor, window_basis
 from momentba_plugin.covariance.peak import argmax_2d, subpixel_offset
 from momentba_plugin.frontend.ncc_response import ncc_response_maps
 
@@ -39,6 +45,57 @@ def timings(fn, repeats: int, inner: int) -> tuple[float, float]:
             fn()
         ts.append((time.perf_counter() - t0) / inner)
     return min(ts), float(np.median(ts))
+
+
+def paired_timings(fns, repeats: int, inner: int) -> list[float]:
+    """Best of `repeats` mean-of-`inner` timings (s) of each of fns, timed in turn within each repeat
+    (so that a change in machine load hits all of them alike)."""
+    for fn in fns:
+        fn()
+    best = [math.inf] * len(fns)
+    for _ in range(repeats):
+        for k, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            for _ in range(inner):
+                fn()
+            best[k] = min(best[k], (time.perf_counter() - t0) / inner)
+    return best
+
+
+def with_path(fast: bool, fn):
+    """fn run on the fast path (fast) or on the torch path (MOMENTBA_NO_FASTPATH=1)."""
+
+    def run():
+        old = os.environ.get(fastpath.ENV_DISABLE)
+        os.environ[fastpath.ENV_DISABLE] = "0" if fast else "1"
+        try:
+            return fn()
+        finally:
+            if old is None:
+                del os.environ[fastpath.ENV_DISABLE]
+            else:
+                os.environ[fastpath.ENV_DISABLE] = old
+
+    return run
+
+
+def fast_vs_torch(repeats: int) -> list[tuple]:
+    """(N, masked share or None, threads, torch best s, fast best s) of covariance_from_response on NCC maps."""
+    rows = []
+    threads_before = torch.get_num_threads()
+    with torch.inference_mode():
+        for n in (1000, 10000):
+            C, valid, _ = ncc_maps(n)
+            inner = max(1, 20000 // n)
+            for mask in (None, valid):
+                for threads in (1, 2):
+                    torch.set_num_threads(threads)
+                    step = lambda: covariance_from_response(C, valid=mask, **OPTS)  # noqa: E731
+                    t_torch, t_fast = paired_timings([with_path(False, step), with_path(True, step)], repeats, inner)
+                    share = None if mask is None else 1 - float(mask.float().mean())
+                    rows.append((n, share, threads, t_torch, t_fast))
+    torch.set_num_threads(threads_before)
+    return rows
 
 
 def synthetic_responses(n: int, size: int = 41, seed: int = 0) -> torch.Tensor:
@@ -99,7 +156,24 @@ def breakdown(C: torch.Tensor, repeats: int) -> list[tuple[str, float, float]]:
         ("covariance_at total (given peaks)", lambda: model.covariance_at(peaks)),
         ("covariance_from_response total", lambda: covariance_from_response(C, **OPTS)),
     ]
+    if fastpath.built():
+        params = kernel_params(OPTS["tau"], OPTS["sigma_w"], (OPTS["eig_min"], OPTS["eig_max"]), 1.0, H, W)
+        both = fastpath.LOCATE | fastpath.MOMENTS
+        stages = [(f"torch path: {name}", with_path(False, fn)) for name, fn in stages] + [
+            ("fast path: kernel, peaks only (fastpath.covariance, LOCATE)", lambda: fastpath.covariance(C, None, fastpath.LOCATE)),
+            ("fast path: kernel, peaks + moments (fastpath.covariance)", lambda: fastpath.covariance(C, None, both, params)),
+            ("fast path: covariance_from_response total", with_path(True, lambda: covariance_from_response(C, **OPTS))),
+        ]
     return [(name, *timings(fn, repeats, 20)) for name, fn in stages]
+
+
+def kernel_description() -> str:
+    """Which build of the compiled kernel runs here (or why none does)."""
+    if not fastpath.built():
+        return "not built (torch path only)"
+    names = {3: "AVX-512", 2: "AVX2+FMA", 1: "SSE2", 0: "portable C"}
+    instance = ctypes.CDLL(str(fastpath.library_path())).mb_instance()
+    return f"{names.get(instance, instance)} instance" + ("" if fastpath.available() else f", disabled by {fastpath.ENV_DISABLE}")
 
 
 def main(argv=None) -> int:
@@ -115,6 +189,8 @@ def main(argv=None) -> int:
         from momentba_plugin.frontend.memory import keep_freed_memory
 
         keep_freed_memory()
+    paired = fast_vs_torch(args.repeats) if fastpath.built() else []
+    torch.set_num_threads(args.threads)
     rows = []
     with torch.inference_mode():
         for n in (1000, 10000):
@@ -136,8 +212,16 @@ def main(argv=None) -> int:
 
     load = os.getloadavg()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float32, inference mode, "
-          f"heap kept: {args.keep_heap}; "
+          f"heap kept: {args.keep_heap}; fast path: {kernel_description()}; "
           f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} cores\n")
+    if paired:
+        print("| covariance_from_response, NCC maps | N | border mask | threads | torch (ms) | fast (ms) "
+              "| speed-up | fast: covariances / s |\n| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |")
+        for n, share, threads, t_torch, t_fast in paired:
+            mask = "none" if share is None else f"{share:.1%} cells masked"
+            print(f"| best of {args.repeats} | {n} | {mask} | {threads} | {t_torch * 1e3:.3f} | {t_fast * 1e3:.3f} "
+                  f"| {t_torch / t_fast:.2f}x | {n / t_fast:.3g} |")
+        print()
     print("| step | N | best (ms) | median (ms) | per match, best (us) | matches / s, best |")
     print("| --- | ---: | ---: | ---: | ---: | ---: |")
     for name, n, best, med in rows:

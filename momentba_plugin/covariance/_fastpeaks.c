@@ -33,10 +33,13 @@ enum { MB_LOCATE = 1, MB_MOMENTS = 2 };
 /* layout of the params array */
 enum { P_INV_TAU, P_FLOOR, P_FLAT_SPAN, P_Z_MIN, P_INV2S2, P_CELL, P_EIG_MIN, P_EIG_MAX, P_REL_DEGEN, P_TINY, P_COUNT };
 
-#define MB_MAX_SIDE 1024 /* longest map side the kernel takes (fastpath.py checks it); a multiple of PAD */
-#define PAD 16           /* rows of the window sums are padded to a multiple of this (one AVX-512 vector) */
+#define MB_MAX_SIDE 1024 /* longest map side the kernel takes (fastpath.py checks it) */
+#define PAD 16           /* lanes of the partial sums (one AVX-512 vector) */
+#define COLS 48          /* columns per block of the window sums (3 AVX-512 vectors per row) */
 
-static inline int padded(int n) { return (n + PAD - 1) / PAD * PAD; }
+/* n rounded up to whole blocks of COLS (the window factors are zero-padded to it) */
+#define AXIS_LEN (MB_MAX_SIDE + COLS) /* room for one axis of window factors, padded */
+static inline int padded(int n) { return (n + COLS - 1) / COLS * COLS; }
 
 int mb_max_side(void) { return MB_MAX_SIDE; }
 int mb_param_count(void) { return P_COUNT; }
@@ -134,6 +137,15 @@ MB_INLINE map_stats scan_map(const float *c, const uint8_t *v, int32_t n)
     return s;
 }
 
+/* every one of the n mask bytes (0 / 1) set */
+MB_INLINE int all_valid(const uint8_t *v, int64_t n)
+{
+    uint8_t all = 1;
+    for (int64_t i = 0; i < n; i++)
+        all &= v[i];
+    return all;
+}
+
 /* Quadratic-fit offset (x, y) in cells about the flat argmax idx (peak.py's subpixel_offset).
  * Returns 1 (BORDER_PEAK, offset 0) when the 3x3 is cut by the edge or the mask or is not finite. */
 MB_INLINE int subpixel_offset(const float *c, const uint8_t *v, int H, int W, int64_t idx, double off[2])
@@ -175,7 +187,7 @@ MB_INLINE int subpixel_offset(const float *c, const uint8_t *v, int H, int W, in
 
 /* Window factors along one axis (moments.py's window_basis): g = exp((d_near^2 - d^2) inv2s2),
  * d = (i - m) cell, rows (g, g d, g d^2) into out[0..2][0..n), 0 from n to the next multiple of PAD. */
-MB_INLINE void window_axis(double m, int n, double cell, double inv2s2, float out[3][MB_MAX_SIDE])
+MB_INLINE void window_axis(double m, int n, double cell, double inv2s2, float out[3][AXIS_LEN])
 {
     double near = nearbyint(m); /* round half to even, as torch.round */
     near = near < 0.0 ? 0.0 : (near > n - 1 ? n - 1 : near);
@@ -194,8 +206,8 @@ MB_INLINE void window_axis(double m, int n, double cell, double inv2s2, float ou
  * cells, 0 elsewhere; broken maps (NaN / empty) use E = 1 on valid cells, as moments.py does after
  * zeroing them. e_buf: scratch of H*W + PAD floats; gx zero from W up to padded(W). */
 MB_INLINE void window_moment_sums(const float *restrict c, const uint8_t *restrict v, int H, int W, float inv_tau,
-                                  float shift, float floor_, int broken, float gx[3][MB_MAX_SIDE],
-                                  float gy[3][MB_MAX_SIDE], float *restrict e_buf, double M[3][3])
+                                  float shift, float floor_, int broken, float gx[3][AXIS_LEN],
+                                  float gy[3][AXIS_LEN], float *restrict e_buf, double M[3][3])
 {
     const int32_t n = H * W;
     if (broken) {
@@ -213,35 +225,38 @@ MB_INLINE void window_moment_sums(const float *restrict c, const uint8_t *restri
             e_buf[i] = exp_nonpositive(l < floor_ ? floor_ : l);
         }
     }
-    for (int i = 0; i < PAD; i++) /* the last row's padded tail reads these */
+    for (int i = 0; i < COLS; i++) /* the last row's padded tail reads these */
         e_buf[n + i] = 0.0f;
-    /* col[a][x] = sum_y gy[a][y] E[y][x] over padded rows: a row's tail (x >= W) reads the next
-     * row's cells, which meet gx = 0 below */
-    const int Wp = padded(W);
-    float col[3][MB_MAX_SIDE];
+    /* Blocks of COLS columns: col_a[x] = sum_y gy[a][y] E[y][x0 + x] (a fixed-size block, kept in
+     * vector registers), then the nine sums over x of col_a gx_b. A block's tail (x0 + x >= W)
+     * reads the next row's cells, which meet gx = 0. */
     for (int a = 0; a < 3; a++)
-        for (int x = 0; x < Wp; x++)
-            col[a][x] = 0.0f;
-    for (int y = 0; y < H; y++) {
-        const float *restrict er = e_buf + (int64_t)y * W;
-        float g0 = gy[0][y], g1 = gy[1][y], g2 = gy[2][y];
-        for (int x = 0; x < Wp; x++) {
-            col[0][x] += g0 * er[x];
-            col[1][x] += g1 * er[x];
-            col[2][x] += g2 * er[x];
+        for (int b = 0; b < 3; b++)
+            M[a][b] = 0.0;
+    for (int x0 = 0; x0 < W; x0 += COLS) {
+        float col0[COLS] = { 0 }, col1[COLS] = { 0 }, col2[COLS] = { 0 };
+        for (int y = 0; y < H; y++) {
+            const float *restrict er = e_buf + (int64_t)y * W + x0;
+            float g0 = gy[0][y], g1 = gy[1][y], g2 = gy[2][y];
+            for (int x = 0; x < COLS; x++) {
+                col0[x] += g0 * er[x];
+                col1[x] += g1 * er[x];
+                col2[x] += g2 * er[x];
+            }
         }
-    }
-    for (int a = 0; a < 3; a++)
-        for (int b = 0; b < 3; b++) {
-            float acc[PAD] = { 0 }; /* PAD partial sums: a vector accumulator */
-            for (int x0 = 0; x0 < Wp; x0 += PAD)
+        const float *col[3] = { col0, col1, col2 };
+        for (int a = 0; a < 3; a++)
+            for (int b = 0; b < 3; b++) {
+                float acc[PAD] = { 0 }; /* PAD partial sums: a vector accumulator */
+                for (int x = 0; x < COLS; x += PAD)
+                    for (int j = 0; j < PAD; j++)
+                        acc[j] += col[a][x + j] * gx[b][x0 + x + j];
+                double sum = 0.0;
                 for (int j = 0; j < PAD; j++)
-                    acc[j] += col[a][x0 + j] * gx[b][x0 + j];
-            double sum = 0.0;
-            for (int j = 0; j < PAD; j++)
-                sum += acc[j];
-            M[a][b] = sum;
-        }
+                    sum += acc[j];
+                M[a][b] += sum;
+            }
+    }
 }
 
 /* spectral.py's clamp_eigenvalues of S = [[a, b], [b, c]]: out (xx, xy, yx, yy), eig (major, minor). */
@@ -282,13 +297,15 @@ MB_INLINE int covariance_body(MB_ARGS)
     const int64_t cells = (int64_t)H * W;
     const float inv_tau = (float)params[P_INV_TAU], floor_ = (float)params[P_FLOOR];
     const float flat_span = (float)params[P_FLAT_SPAN];
-    float gx[3][MB_MAX_SIDE], gy[3][MB_MAX_SIDE];
-    float *e_buf = (mode & MB_MOMENTS) ? malloc(sizeof(float) * (cells + PAD)) : NULL; /* E of one map */
+    float gx[3][AXIS_LEN], gy[3][AXIS_LEN];
+    float *e_buf = (mode & MB_MOMENTS) ? malloc(sizeof(float) * (cells + COLS)) : NULL; /* E of one map */
     if ((mode & MB_MOMENTS) && !e_buf)
         return -2;
     for (int64_t k = 0; k < n; k++) {
         const float *c = C + k * cells;
         const uint8_t *v = valid ? valid + k * cells : NULL;
+        if (v && all_valid(v, cells))
+            v = NULL; /* most maps are not cut by the image border: the cheaper unmasked loops */
         map_stats s = scan_map(c, v, (int32_t)cells);
         if (mode & MB_LOCATE) {
             double off[2];
