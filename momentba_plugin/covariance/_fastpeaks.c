@@ -1,14 +1,14 @@
 /* Fused covariance kernel: response maps -> (sub-pixel peak, moment covariance, flags), float32.
  *
  * The compiled fast path of momentba_plugin.covariance (loaded by fastpath.py through ctypes; plain
- * C99, no Python.h, no OpenMP: fastpath.py splits the maps over its own threads). Each map is
- * visited while it sits in L1:
- *   1. one pass over the valid cells: max (first max wins), min, any NaN;
+ * C99 with GCC attributes, no Python.h, no OpenMP: fastpath.py splits the maps over its own
+ * threads). Each map is visited while it sits in L1:
+ *   1. max (first max wins), min and NaN over the valid cells, as exact integer reductions;
  *   2. the 3x3 quadratic sub-pixel fit about the argmax (peak.py's formulas; BORDER_PEAK when the
  *      3x3 is cut by the edge or the mask, or holds a non-finite value: offset 0);
- *   3. E = exp(max(C/tau - cmax/tau, floor)) (0 outside valid) into a scratch row buffer, then the
- *      nine windowed moments M[a][b] = sum_y g_y dy^a sum_x E g_x dx^b (moments.py's window_basis:
- *      g normalised to 1 at the cell nearest mu, d in full-resolution px);
+ *   3. E = exp(max(C/tau - cmax/tau, floor)) (0 outside valid) into a scratch buffer, then the
+ *      nine windowed moments M[a][b] = sum_y g_y dy^a sum_x E g_x dx^b in blocks of 48 columns
+ *      (moments.py's window_basis: g normalised to 1 at the cell nearest mu, d in full-res px);
  *   4. flags and the closed-form eigenvalue clamp of spectral.py, in double.
  * The torch code in moments.py / peak.py / spectral.py is the reference; tests compare the two.
  * Units: mu in map cells (x = column, y = row), Sigma / eigenvalues in full-resolution px^2.
@@ -18,9 +18,11 @@
 #include <stdlib.h>
 #include <string.h>
 
-/* x86-64 with GCC or clang: the kernel is compiled three times (AVX-512 with 512-bit vectors, AVX2 +
- * FMA, baseline SSE2) and mb_covariance picks one on its first call (__builtin_cpu_supports). */
-#if (defined(__GNUC__) || defined(__clang__)) && defined(__x86_64__) && !defined(MB_NO_DISPATCH)
+/* x86-64 with GCC >= 11: the kernel is compiled three times (AVX-512 with 512-bit vectors, AVX2 +
+ * FMA, baseline SSE2) and one is picked when the library loads (__builtin_cpu_supports). GCC's
+ * target_clones gave neither FMA nor 512-bit vectors in its clones, hence the explicit instances.
+ * Other compilers and CPUs get one portable build (mb_instance() = 0). */
+#if defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 11 && defined(__x86_64__) && !defined(MB_NO_DISPATCH)
 #define MB_DISPATCH 1
 #endif
 /* helpers are inlined into every instance of the kernel, so they get its instruction set */
@@ -37,8 +39,9 @@ enum { P_INV_TAU, P_FLOOR, P_FLAT_SPAN, P_Z_MIN, P_INV2S2, P_CELL, P_EIG_MIN, P_
 #define PAD 16           /* lanes of the partial sums (one AVX-512 vector) */
 #define COLS 48          /* columns per block of the window sums (3 AVX-512 vectors per row) */
 
-/* n rounded up to whole blocks of COLS (the window factors are zero-padded to it) */
 #define AXIS_LEN (MB_MAX_SIDE + COLS) /* room for one axis of window factors, padded */
+
+/* n rounded up to whole blocks of COLS (the window factors are zero-padded to it) */
 static inline int padded(int n) { return (n + COLS - 1) / COLS * COLS; }
 
 int mb_max_side(void) { return MB_MAX_SIDE; }

@@ -16,6 +16,7 @@ import ctypes
 import importlib.machinery
 import logging
 import os
+import platform
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -35,6 +36,9 @@ LOCATE, MOMENTS = 1, 2
 MIN_MAPS_PER_THREAD = 64
 
 _LIB_NAME = "_fastpeaks"
+#: mb_instance() of the SSE2 instance, and of a build without instances (compilers other than GCC
+#: >= 11): on x86-64 both are baseline SSE2 code, 5.5 us per 41x41 map (slower than torch's ~3)
+_SSE2_ONLY, _PORTABLE = 1, 0
 _lock = threading.Lock()
 _state: dict = {}  # "lib": ctypes function or None, "max_side": int, "pool": (workers, executor)
 
@@ -86,6 +90,9 @@ def _load():
     if lib.mb_param_count() != len(KernelParams._fields):
         log.warning("covariance fast path %s is stale (expects %d parameters, not %d); rebuild with "
                     "`pip install -e .`; using torch", path, lib.mb_param_count(), len(KernelParams._fields))
+        return None
+    if lib.mb_instance() == _SSE2_ONLY or (lib.mb_instance() == _PORTABLE and platform.machine() in ("x86_64", "AMD64")):
+        log.info("covariance fast path: baseline x86-64 build (no AVX2/FMA instance), slower than torch; using torch")
         return None
     _state["max_side"] = int(lib.mb_max_side())
     fn = lib.mb_covariance
