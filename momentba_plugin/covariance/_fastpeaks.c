@@ -44,6 +44,9 @@ enum { P_INV_TAU, P_FLOOR, P_FLAT_SPAN, P_Z_MIN, P_INV2S2, P_CELL, P_EIG_MIN, P_
 /* n rounded up to whole blocks of COLS (the window factors are zero-padded to it) */
 static inline int padded(int n) { return (n + COLS - 1) / COLS * COLS; }
 
+/* version of mb_covariance's arguments and outputs: fastpath.py refuses a library built from another */
+#define MB_ABI 1
+int mb_abi(void) { return MB_ABI; }
 int mb_max_side(void) { return MB_MAX_SIDE; }
 int mb_param_count(void) { return P_COUNT; }
 

@@ -36,6 +36,8 @@ LOCATE, MOMENTS = 1, 2
 MIN_MAPS_PER_THREAD = 64
 
 _LIB_NAME = "_fastpeaks"
+#: MB_ABI of the _fastpeaks.c this module was written for
+_ABI = 1
 #: mb_instance() of the SSE2 instance, and of a build without instances (compilers other than GCC
 #: >= 11): on x86-64 both are baseline SSE2 code, 5.5 us per 41x41 map (slower than torch's ~3)
 _SSE2_ONLY, _PORTABLE = 1, 0
@@ -87,9 +89,9 @@ def _load():
     except OSError as exc:
         log.warning("covariance fast path %s could not be loaded (%s); using torch", path, exc)
         return None
-    if lib.mb_param_count() != len(KernelParams._fields):
-        log.warning("covariance fast path %s is stale (expects %d parameters, not %d); rebuild with "
-                    "`pip install -e .`; using torch", path, lib.mb_param_count(), len(KernelParams._fields))
+    if not hasattr(lib, "mb_abi") or lib.mb_abi() != _ABI or lib.mb_param_count() != len(KernelParams._fields):
+        log.warning("covariance fast path %s was built from another version of _fastpeaks.c; rebuild it with "
+                    "`pip install -e .`; using torch", path)
         return None
     if lib.mb_instance() == _SSE2_ONLY or (lib.mb_instance() == _PORTABLE and platform.machine() in ("x86_64", "AMD64")):
         log.info("covariance fast path: baseline x86-64 build (no AVX2/FMA instance), slower than torch; using torch")
