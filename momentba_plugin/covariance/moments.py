@@ -287,7 +287,6 @@ def flat_maps(C: torch.Tensor, cmax: torch.Tensor, valid: torch.Tensor | None, t
     (every `_FLAT_PROBE_STRIDE`-th row and column) rules out almost every textured map for the cost
     of a few small ops; only the maps that pass it are checked exactly.
     """
-    N = C.shape[0]
     s = _FLAT_PROBE_STRIDE
     probe = C.detach()[:, ::s, ::s]
     if valid is not None:
