@@ -122,7 +122,8 @@ class _State:
             return assemble_gauss_newton(self.structure, Jc, Jp, e)
         s = (e * e).sum(0)
         sw = np.sqrt(jac.huber_weights(s, self.prob.huber_k))
-        e, Jc, Jp = e * sw, Jc * sw, Jp * sw
+        if not (sw == 1.0).all():  # all 1 (every observation inside Huber's k): nothing to scale
+            e, Jc, Jp = e * sw, Jc * sw, Jp * sw
         outside = np.flatnonzero(s > self.prob.huber_k ** 2)
         if robust_hessian != "exact" or not outside.size:
             return assemble_gauss_newton(self.structure, Jc, Jp, e)
