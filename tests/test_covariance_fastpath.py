@@ -257,3 +257,26 @@ def test_maps_wider_than_the_kernel_takes_use_torch(kernel_calls):
     assert not fastpath.eligible(C, None)
     res = covariance_from_response(C, **OPTS)
     assert not kernel_calls and res.mu[0, 0].item() == 100.0
+
+
+def _fork_child(C, queue):
+    queue.put(float(covariance_from_response(C, **OPTS).Sigma.sum()))
+
+
+@pytest.mark.skipif("fork" not in __import__("multiprocessing").get_all_start_methods(), reason="no fork here")
+def test_a_forked_child_builds_its_own_thread_pool(kernel_calls, rng):
+    # the child inherits the pool object but not its worker threads: without a fresh pool it would hang
+    import multiprocessing
+
+    torch.set_num_threads(2)
+    C = gaussian_maps(rng, 2 * fastpath.MIN_MAPS_PER_THREAD)
+    expected = float(covariance_from_response(C, **OPTS).Sigma.sum())  # the parent's pool exists now
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_fork_child, args=(C, queue))
+    child.start()
+    child.join(30)
+    if child.exitcode is None:
+        child.kill()
+    assert child.exitcode == 0
+    assert queue.get(timeout=5) == pytest.approx(expected, rel=1e-6)

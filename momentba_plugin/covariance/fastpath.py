@@ -179,6 +179,14 @@ def covariance(C: torch.Tensor, valid: torch.Tensor | None, mode: int, params: K
     return out
 
 
+def _forget_pool_after_fork() -> None:
+    """A forked child inherits the pool object but not its threads: make it build its own."""
+    _state.pop("pool", None)
+
+
+os.register_at_fork(after_in_child=_forget_pool_after_fork)
+
+
 def _pool(workers: int) -> ThreadPoolExecutor:
     """The persistent pool, (re)made when the number of workers asked for changes."""
     with _lock:
