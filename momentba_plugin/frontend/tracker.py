@@ -26,17 +26,18 @@ import math
 import time
 from collections import OrderedDict
 from contextlib import contextmanager
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import torch
 
-from momentba_plugin.covariance import CovFlag, make_covariance, subpixel_peak
+from momentba_plugin.covariance import CovFlag, locate_peaks, make_covariance, subpixel_peak
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.ambiguity import ambiguous
 from momentba_plugin.frontend.detector import DetectorOptions, select_keypoints, shi_tomasi_score
 from momentba_plugin.frontend.image import check_points, to_grey_float32
 from momentba_plugin.frontend.memory import keep_freed_memory
+from momentba_plugin.frontend.ncc_response import NccImage, ncc_maps
 from momentba_plugin.frontend.result import TrackResult
 
 log = logging.getLogger(__name__)
@@ -51,6 +52,11 @@ DEFAULT_FILL_TEXTURE = {"learned": 3e-5, "ncc": math.inf}
 #: synthetic pairs to LK's (0.92 -> 0.96, 680 -> 579 tracks/pair); 2 gave 0.97 but kept so few tracks
 #: that the learned VO needed 32 frames to initialise on TartanAir P000 (189/189 tracked at 1.5).
 DEFAULT_PEAK_RATIO = {"learned": 1.5, "ncc": 1.0}
+#: TrackerOptions.refine_radius per kind (0: off). The learned descriptors live on a stride-2 grid, so
+#: their peak is pixel-locked (median error 0.48-0.57 px on synthetic pairs, 0.74 px on TartanAir); a
+#: 5x5 full-resolution NCC search around it halves that (0.22-0.23 px, 0.46 px) and keeps the same
+#: tracks within 3 px. ncc: its final map already is that search.
+DEFAULT_REFINE_RADIUS = {"learned": 2, "ncc": 0}
 
 
 @dataclass(frozen=True)
@@ -111,6 +117,12 @@ class TrackerOptions:
     #: >= tau * ln(ratio) (ORB / SIFT's second-nearest-neighbour test; frontend.ambiguity). None: the
     #: kind's default (DEFAULT_PEAK_RATIO); 1: off.
     min_peak_ratio: float | None = None
+    #: half-size (px) of a full-resolution NCC search (patch_radius patches) around each final match
+    #: that refines its sub-pixel position; the covariance is then the moment covariance of the
+    #: tracker's own map about the refined position. A refinement whose NCC peak lies on the border of
+    #: that small window (the match is off by more) is not applied. None: the kind's default
+    #: (DEFAULT_REFINE_RADIUS); 0: off.
+    refine_radius: int | None = None
 
     def __post_init__(self):
         for name in ("search_radius", "coarse_radius", "levels", "fb_radius", "patch_radius", "threads", "cache_size"):
@@ -125,6 +137,9 @@ class TrackerOptions:
                 continue
             if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not value >= 0:
                 raise ConfigError(f"SimilarityTracker option {name}: expected a number >= 0, got {value!r}")
+        r = self.refine_radius
+        if r is not None and (isinstance(r, bool) or not isinstance(r, (int, np.integer)) or r < 0):
+            raise ConfigError(f"SimilarityTracker option refine_radius: expected an integer >= 0, got {r!r}")
 
 
 @dataclass
@@ -134,6 +149,7 @@ class PreparedImage:
     grey: np.ndarray
     features: object
     kind: str
+    ncc: object = None  #: full-resolution NccImage for the sub-pixel refinement (made on first use)
 
 
 class SimilarityTracker:
@@ -158,6 +174,10 @@ class SimilarityTracker:
         self.tau = float(self.backend.default_tau if opt.tau is None else opt.tau)
         self.min_score = float(self.backend.default_min_score if opt.min_score is None else opt.min_score)
         self.fill_texture = float(DEFAULT_FILL_TEXTURE[kind] if opt.fill_texture is None else opt.fill_texture)
+        self.refine_radius = int(DEFAULT_REFINE_RADIUS[kind] if opt.refine_radius is None else opt.refine_radius)
+        if kind == "ncc" and self.refine_radius:
+            raise ConfigError("SimilarityTracker option refine_radius: the ncc tracker's final map already is a "
+                              "full-resolution NCC search; use 0")
         self.covariance = make_covariance(covariance, tau=self.tau, sigma_w=opt.sigma_w,
                                           eig_min=opt.eig_min, eig_max=opt.eig_max)
         self.detector_options = DetectorOptions(num_features=num_features, nms_radius=opt.nms_radius,
@@ -236,9 +256,17 @@ class SimilarityTracker:
         lap("coarse")
         resp, valid = self.backend.responses(ref.features, cur.features, 0, kps, centres, opt.search_radius)
         lap("correlation")
-        cov = self.covariance.from_response(resp, valid)
-        lap("covariance")
         origin = np.rint(centres).astype(np.int64)
+        if self.refine_radius:
+            peaks = locate_peaks(resp, valid)
+            lap("covariance")
+            mu = self._refine_subpixel(ref, cur, kps, origin, peaks.mu.double().numpy())
+            peaks = replace(peaks, mu=torch.from_numpy(mu).to(peaks.mu.dtype))
+            lap("refine")
+            cov = self.covariance.covariance_at(peaks)
+        else:
+            cov = self.covariance.from_response(resp, valid)
+        lap("covariance")
         matched = origin + cov.mu.double().numpy() - opt.search_radius
         score = cov.peak.numpy().astype(np.float32)
         flags = cov.flags.numpy().astype(np.int32)
@@ -259,6 +287,24 @@ class SimilarityTracker:
         result = TrackResult(matched, ok, cov.Sigma.double().numpy(), response, score, origin, flags, fb_error)
         lap("finish")
         return result
+
+    def _refine_subpixel(self, ref, cur, kps, origin, mu):
+        """Final-map peaks mu (N, 2) (map cells, maps centred on `origin` (N, 2) px) refined by a
+        full-resolution NCC search of half-size refine_radius around each; returns the new mu in map
+        cells (the old one where the NCC peak lies on that window's border or is not finite)."""
+        R, r = self.options.search_radius, self.refine_radius
+        matched = origin + mu - R
+        resp, valid = ncc_maps(self._ncc_image(ref), self._ncc_image(cur), kps, matched, r)
+        fine, peak, border = subpixel_peak(resp, valid)
+        refined = np.rint(matched) + fine.double().numpy() - r
+        use = (border.numpy() == 0) & np.isfinite(peak.numpy()) & np.isfinite(refined).all(1)
+        return np.where(use[:, None], refined - origin + R, mu)
+
+    def _ncc_image(self, prep: PreparedImage) -> NccImage:
+        """The full-resolution NCC image of a prepared image (made once, kept with it)."""
+        if prep.ncc is None:
+            prep.ncc = NccImage(prep.grey, self.options.patch_radius)
+        return prep.ncc
 
     def _refine_centres(self, ref, cur, level, kps, centres):
         """One coarse level: search around centres/2^l; return the new full-resolution centres (the old
