@@ -204,7 +204,7 @@ def compiled_step(C, valid, mu, *, tau: float, sigma_w: float, eig_bounds: tuple
     BORDER_PEAK flags (N,) int32) or None when mu was given."""
     if not fastpath.eligible(C, valid, mu):
         return None
-    N, H, W = C.shape
+    _, H, W = C.shape
     params = kernel_params(tau, sigma_w, eig_bounds, cell_size, H, W)
     mode = fastpath.MOMENTS | (fastpath.LOCATE if mu is None else 0)
     out = fastpath.covariance(C, valid, mode, params, mu)
