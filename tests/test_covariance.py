@@ -293,10 +293,13 @@ def test_far_negative_responses_float32_matches_float64(rng):
     torch.testing.assert_close(r32.raw.double(), r64.raw, rtol=1e-3, atol=1e-5)  # float32 logits: ~1e-5 tau
 
 
-def test_cache_blocked_passes_equal_the_autograd_path(rng):
+def test_cache_blocked_passes_equal_the_autograd_path(rng, monkeypatch):
     # more maps than one block holds (CHUNK_CELLS / 41^2 = 77), some cut by a mask, one flat, one
-    # NaN outside its mask: the blocked no-grad evaluation must give what the one-pass autograd one gives
+    # NaN outside its mask: the blocked no-grad torch evaluation must give what the one-pass autograd
+    # one gives (the compiled kernel, off here, is compared with both in test_covariance_fastpath.py)
     from momentba_plugin.covariance.moments import CHUNK_CELLS
+
+    monkeypatch.setenv("MOMENTBA_NO_FASTPATH", "1")
 
     n = 3 * CHUNK_CELLS // (H * W) + 5
     C = torch.from_numpy(rng.uniform(-1, 1, (n, H, W))).float()

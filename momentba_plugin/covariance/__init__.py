@@ -2,7 +2,8 @@
 
 Modules: `moments` (the paper's moment covariance), `peak` (argmax + sub-pixel fit), `spectral`
 (closed-form 2x2 eigenvalue clamp), `structure` (Förstner / DAC baseline), `model` (the kind
-switch used everywhere), `statistics`, `flags`.
+switch used everywhere), `statistics`, `flags`, `fastpath` (the optional compiled kernel of the
+no-autograd float32 CPU step, `_fastpeaks.c`; `MOMENTBA_NO_FASTPATH=1` turns it off).
 """
 from momentba_plugin.covariance.flags import CovFlag, describe as describe_flags
 from momentba_plugin.covariance.model import (
