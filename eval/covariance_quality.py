@@ -42,8 +42,8 @@ from scipy.stats import spearmanr
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from momentba_plugin.commands.calibrate import fit_population, population, sequence_samples, track_samples  # noqa: E402
-from momentba_plugin.covariance import locate_peaks  # noqa: E402
+from momentba_plugin.commands.calibrate import (  # noqa: E402
+    fit_population, population, sample_peaks, sequence_samples, track_samples)
 from momentba_plugin.covariance.calibration import Samples, covariances, match_errors  # noqa: E402
 from momentba_plugin.covariance.nees import CHI2_2_95, nees  # noqa: E402
 from momentba_plugin.frontend.tracker import SimilarityTracker  # noqa: E402
@@ -127,8 +127,7 @@ def gross_errors(samples: Samples, model, peaks) -> dict:
 def fit_models(train: Samples, tracker, population_name: str, tau: float | None) -> tuple[dict, dict]:
     """(model per kind, fitted parameters): the tracker's covariance settings with tau / structure_scale
     fitted on `train` over the population (tau of the anisotropic kind given by `tau` when not None)."""
-    with torch.inference_mode():
-        e = match_errors(train, locate_peaks(train.response, train.valid))
+    e = match_errors(train, sample_peaks(train))
     base = tracker.covariance
     fits = {}
     for kind in ("anisotropic", "isotropic"):
@@ -158,8 +157,7 @@ def evaluate_tracker(kind: str, args, options: dict) -> dict:
     shipped_tau = tracker.tau  # the kind's shipped tau, or the calibration's when options give one
     given_tau = shipped_tau if "tau" in options else None
     train = synthetic_samples(tracker, TRAIN, args.frames)
-    with torch.inference_mode():
-        train_peaks = locate_peaks(train.response, train.valid)
+    train_peaks = sample_peaks(train)
     e_train = match_errors(train, train_peaks)
     taus = {name: fit_population(train, lambda t: replace(tracker.covariance, tau=t), name, INLIER_PX, e_train)[0].tau
             for name in ("valid", "inliers")}
@@ -176,8 +174,7 @@ def evaluate_tracker(kind: str, args, options: dict) -> dict:
             datasets[f"HPatches v_graffiti 1-{k}"] = hpatches_samples(tracker, DATA / "hpatches_v_graffiti", k)
     results, tau_rows, gross = {}, {}, {}
     for name, s in datasets.items():
-        with torch.inference_mode():
-            peaks = locate_peaks(s.response, s.valid)
+        peaks = sample_peaks(s)
         keep = population(s, match_errors(s, peaks), "valid", INLIER_PX)
         results[name] = {k: quality(s, models[k], peaks, keep) for k in KINDS}
         tau_rows[name] = {f"{label} {t:.4g}": quality(s, replace(tracker.covariance, tau=t), peaks, keep)["in95"]
@@ -209,14 +206,12 @@ def domain_calibration(tracker, datasets: dict) -> list:
                                             [("HPatches v_graffiti 1-3", datasets["HPatches v_graffiti 1-3"])])
     rows = []
     for fit_name, (fit_samples, targets) in parts.items():
-        with torch.inference_mode():
-            fit_peaks = locate_peaks(fit_samples.response, fit_samples.valid)
+        fit_peaks = sample_peaks(fit_samples)
         fit, _ = fit_population(fit_samples, lambda t: replace(tracker.covariance, tau=t), "valid", INLIER_PX,
                                 match_errors(fit_samples, fit_peaks))
         model = replace(tracker.covariance, tau=fit.tau)
         for eval_name, s in [(fit_name + " (fit data)", fit_samples), *targets]:
-            with torch.inference_mode():
-                peaks = locate_peaks(s.response, s.valid)
+            peaks = sample_peaks(s)
             q = quality(s, model, peaks, population(s, match_errors(s, peaks), "valid", INLIER_PX))
             rows.append({"fit": fit_name, "eval": eval_name, "tau": fit.tau,
                          **{k: q[k] for k in ("n", "nees_mean", "nees_median", "in95", "dac_spearman")}})

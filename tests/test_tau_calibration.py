@@ -5,7 +5,7 @@ import torch
 import yaml
 
 from momentba_plugin.cli import main
-from momentba_plugin.commands.calibrate import sequence_samples, track_samples
+from momentba_plugin.commands.calibrate import sample_peaks, sequence_samples, track_samples
 from momentba_plugin.covariance import locate_peaks, make_covariance
 from momentba_plugin.covariance.calibration import Samples, fit_tau, match_errors, population_mask
 from momentba_plugin.errors import ConfigError
@@ -114,9 +114,15 @@ def test_track_samples_are_the_trackers_own_maps(kind):
     np.testing.assert_array_equal(s.meta["tracker_valid"], res.valid)
     valid = s.valid.numpy()
     np.testing.assert_array_equal(s.response.numpy()[valid], res.response[valid])
-    with torch.inference_mode():
-        e = match_errors(s, locate_peaks(s.response, s.valid))
+    peaks = sample_peaks(s)  # about the tracker's own matches (learned: after its sub-pixel refinement)
+    e = match_errors(s, peaks)
     np.testing.assert_allclose((e + s.truth + res.origin - R)[res.valid], res.kps[res.valid], atol=1e-4)
+    np.testing.assert_allclose(tracker.covariance.covariance_at(peaks).Sigma.double().numpy()[res.valid],
+                               res.cov[res.valid], rtol=1e-4, atol=1e-5)
+    with torch.inference_mode():
+        map_mu = locate_peaks(s.response, s.valid).mu.double().numpy()
+    moved = np.linalg.norm(map_mu - peaks.mu.double().numpy(), axis=1)[res.valid]
+    assert (moved.max() < 1e-5) if kind == "ncc" else (np.median(moved) > 0.05)  # only learned refines
     assert res.valid.sum() > 20 and np.median(np.linalg.norm(e[res.valid], axis=1)) < 1.0
     assert s.meta["in_window"].all() and (s.meta["label"] == 3).all()
 

@@ -68,7 +68,9 @@ def track_samples(tracker, image_a, image_b, kps, truth, *, predicted=None, labe
     """Samples of the tracker's tracks of kps (N, 2) px from image_a into image_b with true positions
     truth (N, 2) px in image_b: its final response maps (re-correlated at the map origins it used, so
     the valid cells are known), truth in map cells, and meta: tracker_valid (N,) bool, in_window (N,)
-    bool (truth inside the search window), label (N,) int8 (-1 without labels), source (N,) str."""
+    bool (truth inside the search window), label (N,) int8 (-1 without labels), source (N,) str,
+    tracker_mu (N, 2) the tracker's own match in map cells (for learned: after its sub-pixel
+    refinement, which the map's own peak does not show; `sample_peaks` uses it)."""
     import numpy as np
 
     from momentba_plugin.covariance.calibration import Samples
@@ -82,8 +84,25 @@ def track_samples(tracker, image_a, image_b, kps, truth, *, predicted=None, labe
     meta = {"tracker_valid": res.valid.copy(),
             "in_window": (np.abs(truth_cells - R) <= R).all(1),
             "label": np.full(n, -1, np.int8) if labels is None else np.asarray(labels, np.int8),
-            "source": np.full(n, source)}
+            "source": np.full(n, source),
+            "tracker_mu": np.asarray(res.kps, np.float64) - res.origin + R}
     return Samples(response, valid, truth_cells, meta)
+
+
+def sample_peaks(samples):
+    """`locate_peaks` of the samples' maps with mu set to the tracker's own matches where the samples
+    record them (meta tracker_mu): the covariance is evaluated about the match the tracker returns."""
+    from dataclasses import replace
+
+    import torch
+
+    from momentba_plugin.covariance import locate_peaks
+
+    with torch.inference_mode():
+        peaks = locate_peaks(samples.response, samples.valid)
+    if "tracker_mu" not in samples.meta:
+        return peaks
+    return replace(peaks, mu=torch.from_numpy(samples.meta["tracker_mu"]).to(peaks.mu.dtype))
 
 
 def sequence_samples(sequence, tracker, *, max_frames: int, start: int = 0, stride: int = 1, progress=False):
@@ -158,7 +177,6 @@ def run(args) -> int:
     import torch
     import yaml
 
-    from momentba_plugin.covariance import locate_peaks
     from momentba_plugin.covariance.calibration import Samples, covariances, match_errors
     from momentba_plugin.covariance.nees import nees_summary
     from momentba_plugin.errors import ConfigError
@@ -178,8 +196,7 @@ def run(args) -> int:
     base = tracker.covariance  # the tracker's covariance step; only tau changes below
     samples = Samples.concat([sequence_samples(load_sequence(s), tracker, max_frames=args.max_frames, start=args.start,
                                                stride=args.stride, progress=not args.quiet) for s in args.sequences])
-    with torch.inference_mode():
-        peaks = locate_peaks(samples.response, samples.valid)
+    peaks = sample_peaks(samples)
     e = match_errors(samples, peaks)
 
     def at(sigma_w):
