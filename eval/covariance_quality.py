@@ -42,9 +42,8 @@ from scipy.stats import spearmanr
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from momentba_plugin.commands.calibrate import (  # noqa: E402
-    fit_population, population, sample_peaks, sequence_samples, track_samples)
-from momentba_plugin.covariance.calibration import Samples, covariances, match_errors  # noqa: E402
+from momentba_plugin.commands.calibrate import fit_population, population, sequence_samples, track_samples  # noqa: E402
+from momentba_plugin.covariance.calibration import Samples, covariances, match_errors, sample_peaks  # noqa: E402
 from momentba_plugin.covariance.nees import CHI2_2_95, nees  # noqa: E402
 from momentba_plugin.frontend.tracker import SimilarityTracker  # noqa: E402
 from momentba_plugin.io import load_sequence  # noqa: E402

@@ -5,9 +5,9 @@ import torch
 import yaml
 
 from momentba_plugin.cli import main
-from momentba_plugin.commands.calibrate import sample_peaks, sequence_samples, track_samples
+from momentba_plugin.commands.calibrate import sequence_samples, track_samples
 from momentba_plugin.covariance import locate_peaks, make_covariance
-from momentba_plugin.covariance.calibration import Samples, fit_tau, match_errors, population_mask
+from momentba_plugin.covariance.calibration import Samples, fit_tau, match_errors, population_mask, sample_peaks
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.tracker import SimilarityTracker
 from momentba_plugin.io import load_sequence

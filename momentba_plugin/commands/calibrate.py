@@ -70,7 +70,7 @@ def track_samples(tracker, image_a, image_b, kps, truth, *, predicted=None, labe
     the valid cells are known), truth in map cells, and meta: tracker_valid (N,) bool, in_window (N,)
     bool (truth inside the search window), label (N,) int8 (-1 without labels), source (N,) str,
     tracker_mu (N, 2) the tracker's own match in map cells (for learned: after its sub-pixel
-    refinement, which the map's own peak does not show; `sample_peaks` uses it)."""
+    refinement, which the map's own peak does not show; `calibration.sample_peaks` uses it)."""
     import numpy as np
 
     from momentba_plugin.covariance.calibration import Samples
@@ -87,22 +87,6 @@ def track_samples(tracker, image_a, image_b, kps, truth, *, predicted=None, labe
             "source": np.full(n, source),
             "tracker_mu": np.asarray(res.kps, np.float64) - res.origin + R}
     return Samples(response, valid, truth_cells, meta)
-
-
-def sample_peaks(samples):
-    """`locate_peaks` of the samples' maps with mu set to the tracker's own matches where the samples
-    record them (meta tracker_mu): the covariance is evaluated about the match the tracker returns."""
-    from dataclasses import replace
-
-    import torch
-
-    from momentba_plugin.covariance import locate_peaks
-
-    with torch.inference_mode():
-        peaks = locate_peaks(samples.response, samples.valid)
-    if "tracker_mu" not in samples.meta:
-        return peaks
-    return replace(peaks, mu=torch.from_numpy(samples.meta["tracker_mu"]).to(peaks.mu.dtype))
 
 
 def sequence_samples(sequence, tracker, *, max_frames: int, start: int = 0, stride: int = 1, progress=False):
@@ -177,7 +161,7 @@ def run(args) -> int:
     import torch
     import yaml
 
-    from momentba_plugin.covariance.calibration import Samples, covariances, match_errors
+    from momentba_plugin.covariance.calibration import Samples, covariances, match_errors, sample_peaks
     from momentba_plugin.covariance.nees import nees_summary
     from momentba_plugin.errors import ConfigError
     from momentba_plugin.frontend.tracker import SimilarityTracker

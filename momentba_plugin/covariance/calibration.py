@@ -81,6 +81,19 @@ class TauFit:
     errors: np.ndarray
 
 
+def sample_peaks(samples: Samples) -> Peaks:
+    """`locate_peaks` of the samples' maps, with mu set to the tracker's own matches where the samples
+    record them (meta 'tracker_mu', map cells; `momentba calibrate`'s track_samples): the covariance is
+    then evaluated about the match the tracker returns (for learned, its sub-pixel refined one)."""
+    from dataclasses import replace
+
+    with torch.inference_mode():
+        peaks = locate_peaks(samples.response, samples.valid)
+    if "tracker_mu" not in samples.meta:
+        return peaks
+    return replace(peaks, mu=torch.from_numpy(np.asarray(samples.meta["tracker_mu"])).to(peaks.mu.dtype))
+
+
 def match_errors(samples: Samples, peaks: Peaks) -> np.ndarray:
     """Errors e = (mu - truth) * cell_size (N, 2) px of the located peaks, NaN where the map gave no
     estimate (a NaN cell or no valid cell: the peak value is not finite)."""
@@ -114,8 +127,7 @@ def fit_tau(samples: Samples, make_model, *, inlier_px: float | None = None, tar
     if len(samples) == 0:
         raise ConfigError("fit_tau: no samples")
     if peaks is None:
-        with torch.inference_mode():
-            peaks = locate_peaks(samples.response, samples.valid)
+        peaks = sample_peaks(samples)
     e = match_errors(samples, peaks)
     keep = population_mask(e, inlier_px)
     if not keep.any():
