@@ -62,8 +62,11 @@ def hat(w) -> np.ndarray:
     """Skew-symmetric matrix ``[w]_x`` with ``hat(w) @ v == cross(w, v)``; (..., 3) -> (..., 3, 3)."""
     w = _as_vectors(w, 3, "hat(w)")
     x, y, z = w[..., 0], w[..., 1], w[..., 2]
-    o = np.zeros_like(x)
-    return np.stack([np.stack([o, -z, y], -1), np.stack([z, o, -x], -1), np.stack([-y, x, o], -1)], -2)
+    W = np.zeros(w.shape[:-1] + (3, 3))
+    W[..., 0, 1], W[..., 0, 2] = -z, y
+    W[..., 1, 0], W[..., 1, 2] = z, -x
+    W[..., 2, 0], W[..., 2, 1] = -y, x
+    return W
 
 
 def vee(W) -> np.ndarray:
@@ -202,8 +205,12 @@ def se3_exp(xi) -> np.ndarray:
     """Pose of the twist ``xi = (rho, phi)`` (translation first); (..., 6) -> (..., 4, 4)."""
     xi = _as_vectors(xi, 6, "se3_exp(xi)")
     rho, phi = xi[..., :3], xi[..., 3:]
-    t = (so3_left_jacobian(phi) @ rho[..., None])[..., 0]
-    return make_pose(so3_exp(phi), t)
+    A, B, C = _rodrigues_coefficients(np.linalg.norm(phi, axis=-1))
+    W = hat(phi)  # so3_exp and so3_left_jacobian of phi, sharing W, W^2 and the coefficients
+    W2 = W @ W
+    R = np.eye(3) + A[..., None, None] * W + B[..., None, None] * W2
+    J = np.eye(3) + B[..., None, None] * W + C[..., None, None] * W2
+    return make_pose(R, (J @ rho[..., None])[..., 0])
 
 
 def se3_log(T) -> np.ndarray:
