@@ -15,9 +15,9 @@ populations:
 Why valid: the tracker's output is what the BA receives, gates included, and the fraction inside
 the 95% ellipse is judged on it. With the tracker's eigenvalue floor (eig_min 0.25 px^2) the inlier
 NEES cannot reach 2 on synthetic scenes: their errors are far below 0.5 px (NCC median 0.12 px),
-so even tau = 1e-3 leaves the mean inlier NEES at 0.26 (ncc) / 1.9 (learned) and the fit stops at
-the grid's lower end (the command says so). Fitted on 'valid', tau gave 0.963 (ncc) / 0.954
-(learned) inside the 95% ellipse on held-out synthetic scenes, against 0.880 / 0.887 for the inlier
+so even tau = 1e-3 leaves the mean inlier NEES at 0.26 (ncc) / 0.93 (learned) and the fit stops at
+the grid's lower end (the command says so). Fitted on 'valid', tau gave 0.963 (ncc) / 0.955
+(learned) inside the 95% ellipse on held-out synthetic scenes, against 0.880 / 0.909 for the inlier
 fit (eval/covariance_quality.py). The mean over 'valid' is set in good part by the few gross errors
 the gates let through, so the inliers come out under-confident (coverage ~0.99); the report gives
 both populations at the fitted tau.
