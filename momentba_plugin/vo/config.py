@@ -20,7 +20,10 @@ CALIBRATION_KEYS = ("magnitude_exponent", "anisotropy_exponent", "reference_px2"
 #: axis ratio (the moments' size overstates the error growth: raw median NEES fell from 0.6 to 0.01
 #: from the smallest to the largest size bin on TartanAir); reference = the median size (px²), so an
 #: ordinary match weighs as much as with constant 1 px² weights. ncc: off (the same fit gives 0.30,
-#: 0.30, 0.56 px², which raised TartanAir ncc anisotropic r_rel from 0.198 to 0.219 deg/frame)
+#: 0.30, 0.56 px², which raised TartanAir ncc anisotropic r_rel from 0.198 to 0.219 deg/frame and the
+#: synthetic suite's from 0.0234 to 0.0285). The learned values predate its sub-pixel refinement
+#: (TrackerOptions.refine_radius): refitted on refined matches the fit gives 0.55, 0.25, 0.50 px²,
+#: which did worse on eval/experiments/synthetic_suite.yaml (0.0309 vs 0.0258 deg/frame), so they stay
 CALIBRATION = {
     "learned": {"magnitude_exponent": 0.30, "anisotropy_exponent": 1.00, "reference_px2": 0.44},
     "ncc": {"magnitude_exponent": 1.0, "anisotropy_exponent": 1.0, "reference_px2": 1.0},
