@@ -48,8 +48,8 @@ def test_anisotropic_information_beats_constant_weights():
     # strongly anisotropic noise (eigenvalues 0.01..2 px^2): weighting by the true covariance must
     # reduce the rotation error clearly on every seed. The oracle's covariances are exact, so the
     # initial BA uses them without the floor meant for a tracker's approximate ones (with it: 0.088
-    # vs 0.090 deg/frame on seed 0)
-    exact = {**CFG, "initializer": {"ba_min_variance_px2": 0.0}}
+    # vs 0.090 deg/frame on seed 0) and with their shapes (initializer.ba_isotropic off)
+    exact = {**CFG, "initializer": {"ba_min_variance_px2": 0.0, "ba_isotropic": False}}
     for seed in (0, 1):
         errs = {}
         for cov in ("anisotropic", "constant"):

@@ -20,6 +20,7 @@ initializer:
   min_good_fraction: 0.75
   min_variance_px2: 1.0
   ba_min_variance_px2: 1.0
+  ba_isotropic: true
   max_frames: 40
   min_track_fraction: 0.1
 tracking:

@@ -78,6 +78,13 @@ class InitializerConfig:
     #: approximate covariances tipped that low-parallax BA into the rotation/translation ambiguity
     #: (odometry._build_map); 0 for covariances known to be exact (the simulation's oracle)
     ba_min_variance_px2: float = 1.0
+    #: the initial two-view BA weighs each match by the size of its covariance only (tr/2 * I, then
+    #: the floor above); the checks before it, pose-only and local BA use the full ellipses. At ~1 deg
+    #: of parallax the ellipses' directions pushed that one BA into the rotation/translation
+    #: ambiguity: TartanAir P000 anisotropic r_rel learned 0.128 -> 0.094, ncc 0.198 -> 0.162
+    #: deg/frame with it; synthetic suite ncc 0.0234 either way, learned 0.0258 -> 0.0275.
+    #: False for covariances known to be exact (the simulation's oracle)
+    ba_isotropic: bool = True
     #: the reference frame is replaced when this many frames passed without success ...
     max_frames: int = 40
     #: ... or when fewer than this fraction of its features (or than min_matches) are still tracked

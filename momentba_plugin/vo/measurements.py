@@ -44,6 +44,12 @@ def to_undistorted(camera, uv_d: np.ndarray, cov_d: np.ndarray):
     return np.where(ok[:, None], uv, 0.0), cov, info, ok
 
 
+def isotropic_part(cov: np.ndarray) -> np.ndarray:
+    """tr(C)/2 * I of covariances (N, 2, 2) px²: the same size (mean variance), no direction."""
+    c = np.asarray(cov, np.float64)
+    return 0.5 * (c[:, 0, 0] + c[:, 1, 1])[:, None, None] * np.eye(2)
+
+
 def floored_information(cov: np.ndarray, min_variance_px2: float) -> np.ndarray:
     """Information (N, 2, 2) px^-2 of covariances (N, 2, 2) px² with min_variance_px2 * I added: a
     floor for gates that a tracker's over-confident sub-pixel covariances would make too strict."""

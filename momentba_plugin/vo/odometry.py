@@ -34,7 +34,7 @@ from momentba_plugin.vo import triangulation as tri
 from momentba_plugin.vo.config import VOConfig
 from momentba_plugin.vo.initializer import initialize_two_view
 from momentba_plugin.vo.map import Map
-from momentba_plugin.vo.measurements import floored_information, to_undistorted
+from momentba_plugin.vo.measurements import floored_information, isotropic_part, to_undistorted
 from momentba_plugin.vo.poses import orthonormalised, power
 from momentba_plugin.vo.tracking import optimise_pose, search_centres, track_into
 from momentba_plugin.vo.tracks import Tracks
@@ -346,13 +346,15 @@ class VisualOdometry:
         kf0.point_id[rows[good]] = pids
         kf1.point_id[np.flatnonzero(good)] = pids
         # initial BA: both keyframes and all points, the reference fixed; the scale is reset after.
-        # Weights: the covariances + initializer.ba_min_variance_px2 I. With two views and ~1 deg of
-        # parallax, weights that are wrong in shape slide this BA into the rotation/translation
-        # ambiguity (TartanAir P000, learned, calibrated anisotropic: 0.88 deg rotation error after
-        # the two-view fit, 2.33 deg after a BA with the raw weights, 0.40 deg with the floor)
+        # Weights: the covariances (their size only with initializer.ba_isotropic) +
+        # initializer.ba_min_variance_px2 I. With two views and ~1 deg of parallax, weights that are
+        # wrong in shape slide this BA into the rotation/translation ambiguity (TartanAir P000,
+        # learned, calibrated anisotropic: 0.88 deg rotation error after the two-view fit, 2.33 deg
+        # after a BA with the raw weights, 0.40 deg with the floor)
+        cfg_i = self.config.initializer
         kpos, krows, pid, uv, _ = m.observations([kf0, kf1])
         cov = np.concatenate([kf.cov[krows[kpos == k]] for k, kf in enumerate((kf0, kf1))])  # rows in kpos order
-        info = floored_information(cov, self.config.initializer.ba_min_variance_px2)
+        info = floored_information(isotropic_part(cov) if cfg_i.ba_isotropic else cov, cfg_i.ba_min_variance_px2)
         res = solve_ba(np.stack([kf0.T_cw, kf1.T_cw]), m.points.xyz, kpos, pid, uv, info, self.K, fixed=(0,),
                        huber=cfg_m.huber, max_iters=20, reject_outliers=True, invalid_info="reject")
         bad = ~np.asarray(res.inliers, bool)
