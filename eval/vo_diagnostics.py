@@ -259,8 +259,12 @@ def report(seq, args, options, overrides) -> dict:
         print(f"\ncommon frames {len(common)}: mean r_rel {a} {da.mean():.4f}, {b} {db.mean():.4f}; "
               f"frames where {b} loses most (frame: {a} / {b} deg):")
         print(", ".join(f"{common[i]}: {da[i]:.3f}/{db[i]:.3f}" for i in order[:12]))
-        print(f"share of the mean difference from those 10 frames: "
-              f"{(db[order[:10]] - da[order[:10]]).sum() / max((db - da).sum(), 1e-12):.2f}")
+        worst, total = (db[order[:10]] - da[order[:10]]).sum(), (db - da).sum()
+        if total > 0:
+            print(f"share of the mean difference from those 10 frames: {worst / total:.2f}")
+        else:
+            print(f"{b} is better on the mean ({total / len(common):+.4f} deg/frame); those 10 frames add "
+                  f"{worst / len(common):+.4f} deg/frame to its mean")
     return per_frame
 
 
