@@ -93,14 +93,12 @@ def moment_covariance(
     """
     response, valid = checks.response_maps(response, valid)
     mu = checks.points("mu", mu, response.shape[0], response)
-    settings = dict(tau=checks.positive("tau", tau), sigma_w=checks.positive("sigma_w", sigma_w),
-                    eig_bounds=checks.eig_bounds(eig_min, eig_max), cell_size=checks.positive("cell_size", cell_size))
-    fast = None if (return_entropy or return_P) else compiled_step(response, valid, mu, **settings)
-    if fast is not None:
-        res = fast[1]
-    else:
-        _, cmax = argmax_2d(response, valid)
-        res = window_moments(response, mu, cmax, valid, **settings, want_entropy=return_entropy, want_P=return_P)
+    res = window_moments(
+        response, mu, None, valid,
+        tau=checks.positive("tau", tau), sigma_w=checks.positive("sigma_w", sigma_w),
+        eig_bounds=checks.eig_bounds(eig_min, eig_max), cell_size=checks.positive("cell_size", cell_size),
+        want_entropy=return_entropy, want_P=return_P,
+    )
     return res if (return_details or return_entropy or return_P) else res.Sigma
 
 
@@ -116,7 +114,7 @@ def outside_to_neg_inf(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 def window_moments(
     C: torch.Tensor,
     mu: torch.Tensor,
-    cmax: torch.Tensor,
+    cmax: torch.Tensor | None,
     valid: torch.Tensor | None,
     *,
     tau: float,
@@ -129,13 +127,15 @@ def window_moments(
     """Core of `moment_covariance` on checked arguments.
 
     C: (N, H, W) response (cells outside `valid` may hold anything); cmax: (N,) its detached
-    maximum over the valid cells (`peak.argmax_2d`, which the caller has from the peak step; the
-    compiled route finds the same value itself). See `moment_covariance` for the rest.
+    maximum over the valid cells (`peak.argmax_2d`, which the caller has from the peak step), or None
+    to have it found here (the compiled route finds it itself). See `moment_covariance` for the rest.
     """
     if not (want_entropy or want_P):
         fast = compiled_step(C, valid, mu, tau=tau, sigma_w=sigma_w, eig_bounds=eig_bounds, cell_size=cell_size)
         if fast is not None:
             return fast[1]
+    if cmax is None:
+        _, cmax = argmax_2d(C, valid)
     N, H, W = C.shape
     eig_min, eig_max = eig_bounds
     dtype, device = C.dtype, C.device
