@@ -180,21 +180,20 @@ def evaluate_tracker(kind: str, args, options: dict) -> dict:
                           for label, t in (("tracker's" if given_tau else "shipped", shipped_tau), ("fit on valid", taus["valid"]),
                                            ("fit on inliers", taus["inliers"]))}
         gross[name] = gross_errors(s, models["anisotropic"], peaks)
-    domain = domain_calibration(tracker, datasets)
+    domain = domain_calibration(tracker, datasets, tartanair if TARTANAIR_SPREAD in datasets else None)
     return {"shipped_tau": shipped_tau, "tau_by_population": taus, "fitted": fits, "domain": domain, "tau_source":
             "--calibration" if given_tau is not None else f"fit on the training scenes, '{args.population}' population",
             "eig_min": tracker.covariance.eig_min, "eig_max": tracker.covariance.eig_max, "results": results,
             "tau_choice_in95": tau_rows, "gross": gross}
 
 
-def domain_calibration(tracker, datasets: dict) -> list:
+def domain_calibration(tracker, datasets: dict, tartanair=None) -> list:
     """tau fitted (valid population, mean NEES 2) on one part of a real data set and applied to another
     part of it: TartanAir pairs of frames 0-47 -> the spread pairs from frame 60 on; HPatches 1->2 ->
-    1->3. What a user who calibrates on their own data gets. Rows: {fit, eval, tau, n, nees_mean,
-    nees_median, in95, dac_spearman}."""
+    1->3. What a user who calibrates on their own data gets. tartanair: the loaded clip (None: no
+    TartanAir rows). Rows: {fit, eval, tau, n, nees_mean, nees_median, in95, dac_spearman}."""
     parts = {}
-    if TARTANAIR_SPREAD in datasets:
-        tartanair = load_sequence(str(DATA / "tartanair_hospital_P000"))
+    if tartanair is not None:
         spread = datasets[TARTANAIR_SPREAD]
         later = np.array([int(src.rsplit(":", 1)[1]) >= 60 for src in spread.meta["source"]])
         parts["TartanAir frames 0-47 (24 pairs)"] = (
@@ -209,8 +208,8 @@ def domain_calibration(tracker, datasets: dict) -> list:
         fit, _ = fit_population(fit_samples, lambda t: replace(tracker.covariance, tau=t), "valid", INLIER_PX,
                                 match_errors(fit_samples, fit_peaks))
         model = replace(tracker.covariance, tau=fit.tau)
-        for eval_name, s in [(fit_name + " (fit data)", fit_samples), *targets]:
-            peaks = sample_peaks(s)
+        for eval_name, s, peaks in [(fit_name + " (fit data)", fit_samples, fit_peaks),
+                                    *((name, t, sample_peaks(t)) for name, t in targets)]:
             q = quality(s, model, peaks, population(s, match_errors(s, peaks), "valid", INLIER_PX))
             rows.append({"fit": fit_name, "eval": eval_name, "tau": fit.tau,
                          **{k: q[k] for k in ("n", "nees_mean", "nees_median", "in95", "dac_spearman")}})
