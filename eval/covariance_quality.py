@@ -18,7 +18,8 @@ detector, coarse-to-fine search, validity gates, covariance eigenvalues clamped 
    and the same clip sampled over its whole length (every 8th pair, 24 pairs)
    — over the 'valid' tracks: NEES mean / median, the fraction inside the 95% ellipse (chi^2_2 5.991;
    target 0.95 +- 0.03), the DAC check (10 equal-count bins by lambda_max: RMS error along the major
-   axis vs predicted sqrt(mean lambda_max), Spearman >= 0.9), and on 'edge' texture the error variance
+   axis vs predicted sqrt(mean lambda_max), Spearman >= 0.9; also over the valid tracks within 3 px,
+   since a few gross errors decide a bin's RMS), and on 'edge' texture the error variance
    along / across the major axis next to the predicted one.
 3. Gross errors (> 5 px): their share among all tracks with truth and among all valid ones, truth
    inside the window or not (what the tracker's gates let through); the coverage of every valid
@@ -63,8 +64,10 @@ def synthetic_samples(tracker, specs, frames):
     return Samples.concat([sequence_samples(load_sequence(s.format(n=frames)), tracker, max_frames=frames) for s in specs])
 
 
-def hpatches_samples(tracker, folder: Path, target: int, offset=6.0, seed=0) -> Samples:
-    """The tracker's keypoints of image 1 tracked into image `target` from truth + uniform(+-offset)."""
+def hpatches_samples(tracker, folder: Path, target: int, offset=6.0, seed=0, correction=None) -> Samples:
+    """The tracker's keypoints of image 1 tracked into image `target` from truth + uniform(+-offset).
+    correction: None, or a function moving the homography's truth (M, 2) px in image `target`
+    (`eval/hpatches_truth.py`)."""
     import cv2
 
     img1 = cv2.imread(str(folder / "1.ppm"))
@@ -73,10 +76,22 @@ def hpatches_samples(tracker, folder: Path, target: int, offset=6.0, seed=0) -> 
     H = np.loadtxt(folder / f"H_1_{target}")
     p = np.c_[kps, np.ones(len(kps))] @ H.T
     truth = p[:, :2] / p[:, 2:3]
+    if correction is not None:
+        truth = correction(truth)
     inside = (truth >= 0).all(1) & (truth[:, 0] <= imgk.shape[1] - 1) & (truth[:, 1] <= imgk.shape[0] - 1)
     kps, truth = kps[inside], truth[inside]
     predicted = truth + np.random.default_rng(seed).uniform(-offset, offset, truth.shape)
     return track_samples(tracker, img1, imgk, kps, truth, predicted=predicted, source=f"hpatches 1-{target}")
+
+
+def dac_check(lam_major, along, bins: int = 10):
+    """DAC-style check: (predicted sigma per bin (px), measured RMS error along the major axis per bin
+    (px), their Spearman rank correlation) over `bins` equal-count bins by lambda_max (px^2)."""
+    parts = np.array_split(np.argsort(lam_major, kind="stable"), bins)
+    pred = np.array([np.sqrt(lam_major[b].mean()) for b in parts])
+    meas = np.array([np.sqrt(np.mean(along[b] ** 2)) for b in parts])
+    rho = float(spearmanr(pred, meas).statistic) if np.ptp(pred) > 0 else float("nan")
+    return pred, meas, rho
 
 
 def quality(samples: Samples, model, peaks, keep) -> dict:
@@ -89,12 +104,11 @@ def quality(samples: Samples, model, peaks, keep) -> dict:
     lam, V = np.linalg.eigh(S)  # ascending: V[:, :, 1] major axis
     along = np.einsum("ni,ni->n", e, V[:, :, 1])
     across = np.einsum("ni,ni->n", e, V[:, :, 0])
-    bins = np.array_split(np.argsort(lam[:, 1], kind="stable"), 10)
-    pred = np.array([np.sqrt(lam[b, 1].mean()) for b in bins])
-    meas = np.array([np.sqrt(np.mean(along[b] ** 2)) for b in bins])
+    pred, meas, out["dac_spearman"] = dac_check(lam[:, 1], along)
     out["dac_pred_sigma"] = pred.round(3).tolist()
     out["dac_rms_error"] = meas.round(3).tolist()
-    out["dac_spearman"] = float(spearmanr(pred, meas).statistic) if np.ptp(pred) > 0 else float("nan")
+    inlier = np.linalg.norm(e, axis=1) <= INLIER_PX
+    _, _, out["dac_spearman_inliers"] = dac_check(lam[inlier, 1], along[inlier])
     edge = samples.meta["label"][keep] == 2
     if edge.sum() >= 20:
         out["edge"] = {"n": int(edge.sum()), "var_along": float(np.var(along[edge])), "var_across": float(np.var(across[edge])),
@@ -191,7 +205,8 @@ def domain_calibration(tracker, datasets: dict, tartanair=None) -> list:
     """tau fitted (valid population, mean NEES 2) on one part of a real data set and applied to another
     part of it: TartanAir pairs of frames 0-47 -> the spread pairs from frame 60 on; HPatches 1->2 ->
     1->3. What a user who calibrates on their own data gets. tartanair: the loaded clip (None: no
-    TartanAir rows). Rows: {fit, eval, tau, n, nees_mean, nees_median, in95, dac_spearman}."""
+    TartanAir rows). Rows: {fit, eval, tau, n, nees_mean, nees_median, in95, dac_spearman,
+    dac_spearman_inliers}."""
     parts = {}
     if tartanair is not None:
         spread = datasets[TARTANAIR_SPREAD]
@@ -212,7 +227,8 @@ def domain_calibration(tracker, datasets: dict, tartanair=None) -> list:
                                     *((name, t, sample_peaks(t)) for name, t in targets)]:
             q = quality(s, model, peaks, population(s, match_errors(s, peaks), "valid", INLIER_PX))
             rows.append({"fit": fit_name, "eval": eval_name, "tau": fit.tau,
-                         **{k: q[k] for k in ("n", "nees_mean", "nees_median", "in95", "dac_spearman")}})
+                         **{k: q[k] for k in ("n", "nees_mean", "nees_median", "in95", "dac_spearman",
+                                                   "dac_spearman_inliers")}})
     return rows
 
 
@@ -235,9 +251,11 @@ def per_dataset(report: dict):
 
 def print_tables(report: dict) -> None:
     markdown_table("Covariance quality, anisotropic kind, over the valid tracks (truth inside the search window):",
-                   ["tracker", "data", "tau", "n", "NEES mean", "NEES median", "in 95% ellipse", "DAC Spearman"],
+                   ["tracker", "data", "tau", "n", "NEES mean", "NEES median", "in 95% ellipse", "DAC Spearman",
+                    f"DAC Spearman, errors <= {INLIER_PX:g} px"],
                    [(kind, name, f"{report[kind]['fitted']['anisotropic']:.4g}", r["n"], f"{r['nees_mean']:.3g}",
-                     f"{r['nees_median']:.3g}", f"{r['in95']:.3f}", f"{r['dac_spearman']:.3f}")
+                     f"{r['nees_median']:.3g}", f"{r['in95']:.3f}", f"{r['dac_spearman']:.3f}",
+                     f"{r['dac_spearman_inliers']:.3f}")
                     for kind, name, per in per_dataset(report) for r in [per["anisotropic"]]])
     for kind, rep in report.items():
         choice = rep["tau_choice_in95"]
@@ -251,9 +269,10 @@ def print_tables(report: dict) -> None:
     markdown_table("Calibrated on the domain: tau fitted (valid tracks, mean NEES 2) on one part of a real data set, "
                    "applied to another (anisotropic)",
                    ["tracker", "tau fitted on", "evaluated on", "tau", "n", "NEES mean", "NEES median", "in 95% ellipse",
-                    "DAC Spearman"],
+                    "DAC Spearman", f"DAC Spearman, errors <= {INLIER_PX:g} px"],
                    [(kind, r["fit"], r["eval"], f"{r['tau']:.4g}", r["n"], f"{r['nees_mean']:.3g}", f"{r['nees_median']:.3g}",
-                     f"{r['in95']:.3f}", f"{r['dac_spearman']:.3f}") for kind, rep in report.items() for r in rep["domain"]])
+                     f"{r['in95']:.3f}", f"{r['dac_spearman']:.3f}", f"{r['dac_spearman_inliers']:.3f}")
+                    for kind, rep in report.items() for r in rep["domain"]])
     markdown_table("DAC bins (anisotropic): predicted sigma_max (px) -> measured RMS error along the major axis (px)",
                    ["tracker", "data", "predicted", "measured"],
                    [(kind, name, " ".join(f"{v:.2f}" for v in r["dac_pred_sigma"]), " ".join(f"{v:.2f}" for v in r["dac_rms_error"]))
