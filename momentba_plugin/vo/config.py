@@ -131,6 +131,14 @@ class MappingConfig:
     cull_found_ratio: float = 0.25
     #: keyframes kept with their observations; older ones keep only their pose (in the outputs)
     max_keyframes: int = 30
+    #: solve each keyframe's local BA in a worker while the next frame is tracked; the result is
+    #: applied at a fixed point of that frame (after its pose-only step, before its keyframe
+    #: decision), so the output does not depend on the worker's timing; the keyframe frame's pose is
+    #: written one frame later (odometry.py). False: the BA runs inside the keyframe step
+    pipelined_ba: bool = False
+    #: where a pipelined BA runs: "process" (a child process, no GIL shared with the tracker) or
+    #: "thread" (vo/mapping_worker.py)
+    ba_worker: str = "process"
 
 
 @dataclass
@@ -181,6 +189,8 @@ def validate(cfg: VOConfig, source: str) -> None:
     if cfg.tracking.match_against not in ("keyframe", "previous"):
         raise ConfigError(f"{source}: tracking.match_against must be 'keyframe' or 'previous', "
                           f"got {cfg.tracking.match_against!r}")
+    if m.ba_worker not in ("process", "thread"):
+        raise ConfigError(f"{source}: mapping.ba_worker must be 'process' or 'thread', got {m.ba_worker!r}")
     positive = {"frontend.num_features": fe.num_features, "mapping.window": m.window,
                 "mapping.max_keyframes": m.max_keyframes, "tracking.min_inliers": cfg.tracking.min_inliers,
                 "initializer.ransac_iterations": cfg.initializer.ransac_iterations,

@@ -1,5 +1,5 @@
-"""Local mapping, run synchronously at each new keyframe: the keyframe decision, new map points from
-candidate tracks, local bundle adjustment over a covisibility window, and outlier removal.
+"""Local mapping at each new keyframe: the keyframe decision, new map points from candidate tracks,
+local bundle adjustment over a covisibility window, and outlier removal.
 
 A candidate track (no map point yet) is triangulated between its oldest observation in the map
 and the new keyframe once the ray angle reaches the threshold; until then it keeps being tracked.
@@ -7,6 +7,9 @@ Local BA: the new keyframe and its ``window - 1`` most covisible keyframes are f
 keyframes (still in the map) that see the window's points are fixed. The monocular gauge (pose +
 scale, 7 dof) needs at least ``min_fixed_keyframes`` (default 2) fixed poses: when the covisible
 neighbours outside the window are fewer, the oldest keyframes of the window are fixed as well.
+The BA is prepared (`prepare_local_ba`: a copy of the window), solved (`mapping_worker.run_solver`,
+here or in a worker) and applied by keyframe and point id (`apply_local_ba`), so the map may change
+between the first and the last step (`mapping.pipelined_ba`).
 """
 from __future__ import annotations
 
@@ -14,10 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from momentba_plugin.ba import solve_ba
 from momentba_plugin.vo import triangulation as tri
 from momentba_plugin.vo.config import MappingConfig
 from momentba_plugin.vo.map import Keyframe, Map
+from momentba_plugin.vo.mapping_worker import run_solver
 from momentba_plugin.vo.measurements import floored_information
 from momentba_plugin.vo.poses import orthonormalised
 
@@ -135,25 +138,60 @@ def local_window(m: Map, kf: Keyframe, cfg: MappingConfig):
     return [m.keyframes[i] for i in free], [m.keyframes[i] for i in sorted(fixed)], local
 
 
-def local_bundle_adjustment(m: Map, kf: Keyframe, K, cfg: MappingConfig) -> LocalBAResult | None:
-    """Optimise the window around `kf`, update poses and points, detach outlier observations."""
+@dataclass
+class LocalBAProblem:
+    """A local BA copied out of the map, so that a worker may solve it while the map changes.
+    ``keyframe_ids`` (M,): the free keyframes first (``n_free``), then the fixed ones;
+    ``point_ids`` (P,) sorted; ``job``: the keyword arguments of `solve_ba` (poses T_cw (M, 4, 4),
+    points (P, 3) world, observations by position in those two arrays)."""
+
+    keyframe_ids: np.ndarray
+    n_free: int
+    point_ids: np.ndarray
+    job: dict
+
+
+def prepare_local_ba(m: Map, kf: Keyframe, K, cfg: MappingConfig) -> LocalBAProblem | None:
+    """The local BA around `kf` (see the module docstring); None when it has nothing to optimise."""
     free, fixed, local = local_window(m, kf, cfg)
     kfs = free + fixed
     if len(local) == 0 or not free:
         return None
-    kpos, rows, pid, uv, info = m.observations(kfs, local)
-    pidx = np.searchsorted(local, pid)
+    kpos, _, pid, uv, info = m.observations(kfs, local)
     idx, _ = m.points.index(local)
-    T = np.stack([k.T_cw for k in kfs])
-    res = solve_ba(T, m.points.xyz[idx], kpos, pidx, uv, info, K, fixed=tuple(range(len(free), len(kfs))),
-                   huber=cfg.huber, max_iters=cfg.ba_iterations, reject_outliers=True, invalid_info="reject")
-    for k, T_new in zip(free, res.T_cw[: len(free)]):
-        k.T_cw = orthonormalised(T_new)
-    m.points.xyz[idx] = res.points
-    bad = ~np.asarray(res.inliers, bool)
-    for pos in np.unique(kpos[bad]):
-        sel = bad & (kpos == pos)
-        m.detach(kfs[pos], rows[sel])
-    m.update_normals(local)
-    return LocalBAResult([k.id for k in free], [k.id for k in fixed], len(uv), int(bad.sum()),
-                         float(res.cost_initial), float(res.cost_final), float(res.time_s))
+    job = dict(T_cw=np.stack([k.T_cw for k in kfs]), points=m.points.xyz[idx], cam_idx=kpos,
+               pt_idx=np.searchsorted(local, pid), uv=uv, info=info, K=np.array(K, np.float64),
+               fixed=tuple(range(len(free), len(kfs))), huber=cfg.huber, max_iters=cfg.ba_iterations,
+               reject_outliers=True, invalid_info="reject")
+    return LocalBAProblem(np.array([k.id for k in kfs], np.int64), len(free), local, job)
+
+
+def apply_local_ba(m: Map, problem: LocalBAProblem, out: dict) -> LocalBAResult:
+    """Write a solved `problem` (`run_solver`'s dict) into the map BY ID: the free keyframes' poses
+    and the points still in the map; outlier observations are detached where the keyframe (still in
+    the map) observes the same point; normals of those points are updated. Keyframes, points and
+    observations added or removed since `prepare_local_ba` are left as they are."""
+    free_ids = problem.keyframe_ids[: problem.n_free]
+    for kid, T_new in zip(free_ids, out["T_cw"][: problem.n_free]):
+        if kid in m.keyframes:
+            m.keyframes[kid].T_cw = orthonormalised(T_new)
+    idx, alive = m.points.index(problem.point_ids)
+    m.points.xyz[idx[alive]] = out["points"][alive]
+    bad = ~np.asarray(out["inliers"], bool)
+    bad_kf = problem.keyframe_ids[problem.job["cam_idx"][bad]]
+    bad_pid = problem.point_ids[problem.job["pt_idx"][bad]]
+    for kid in np.unique(bad_kf):
+        if kid in m.keyframes:
+            kf = m.keyframes[kid]
+            m.detach(kf, np.flatnonzero(np.isin(kf.point_id, bad_pid[bad_kf == kid])))
+    m.update_normals(problem.point_ids[alive])
+    return LocalBAResult(free_ids.tolist(), problem.keyframe_ids[problem.n_free:].tolist(), len(bad),
+                         int(bad.sum()), float(out["cost_initial"]), float(out["cost_final"]), float(out["time_s"]))
+
+
+def local_bundle_adjustment(m: Map, kf: Keyframe, K, cfg: MappingConfig) -> LocalBAResult | None:
+    """Optimise the window around `kf` now: update poses and points, detach outlier observations."""
+    problem = prepare_local_ba(m, kf, K, cfg)
+    if problem is None:
+        return None
+    return apply_local_ba(m, problem, run_solver(problem.job))

@@ -12,9 +12,22 @@ initialisation, and the new map is placed at that frame's pose with the scale ch
 new motion has the last known speed. Frames between a reference and the frame that initialises get
 their poses afterwards (pose-only against the new map), so they are not lost.
 
-Each call of `process(frame)` returns the frame's ``T_wc`` (camera -> world) or None, and queues the
-poses it produced (possibly several, in frame order) for `pop_poses()`; keyframes that leave the map
-are queued for `pop_keyframes()` with their final poses (`finish()` releases the rest).
+Local BA: synchronous by default (inside the keyframe step). With ``mapping.pipelined_ba`` the
+keyframe step inserts the keyframe, triangulates, copies the BA window out (`prepare_local_ba`) and
+hands it to a worker (vo/mapping_worker.py), rebases the tracks and returns; the next processed
+frame is tracked and pose-optimised against the pre-BA map, then waits for the result and applies it
+(`_apply_pending`: by keyframe / point id, then the culling and the memory bound that follow a BA),
+moves its own pose with the keyframe's correction (T_cw_new = T_cw_old T_kf_old^-1 T_kf_new, the
+relative pose kept) and only then takes its keyframe decision. The wait sits at that fixed point of
+every frame, so the output is the same whatever the worker's timing. The keyframe frame's pose is
+written after its BA, i.e. together with the next frame's; `finish()` applies a pending result; a
+tracking loss discards it (the keyframe frame keeps its pose-only estimate).
+
+Each call of `process(frame)` returns the frame's ``T_wc`` (camera -> world) written in that call,
+or None (not tracked, waiting for initialisation, or a pipelined keyframe whose pose comes with the
+next frame), and queues the poses it produced (possibly several, in frame order) for `pop_poses()`;
+keyframes that leave the map are queued for `pop_keyframes()` with their final poses (`finish()`
+releases the rest and stops the worker).
 """
 from __future__ import annotations
 
@@ -34,6 +47,7 @@ from momentba_plugin.vo import triangulation as tri
 from momentba_plugin.vo.config import VOConfig
 from momentba_plugin.vo.initializer import initialize_two_view
 from momentba_plugin.vo.map import Map
+from momentba_plugin.vo.mapping_worker import make_worker
 from momentba_plugin.vo.measurements import floored_information, isotropic_part, to_undistorted
 from momentba_plugin.vo.poses import orthonormalised, power
 from momentba_plugin.vo.tracking import optimise_pose, search_centres, track_into
@@ -68,6 +82,18 @@ class _InitState:
     info: np.ndarray = None
     have_cov: bool = False
     history: list = field(default_factory=list)  # (frame_index, timestamp, track_id, uv, info)
+
+
+@dataclass
+class _PendingBA:
+    """A local BA handed to the worker at keyframe `kf` (frame `index`, `timestamp`), not yet
+    applied; ``T_kf`` is the keyframe's pose (T_cw) it was prepared with."""
+
+    kf_id: int
+    index: int
+    timestamp: float
+    T_kf: np.ndarray
+    problem: lm.LocalBAProblem
 
 
 @dataclass
@@ -130,6 +156,9 @@ class VisualOdometry:
         self._mapped_at_kf = 0
         self._cov_sum = np.zeros(3)    # trace, anisotropy, count of the measurements used
         self._frame_to_world = np.eye(4)
+        #: the pipelined local BA's worker (started here: a process imports while the map initialises)
+        self._worker = make_worker(self.config.mapping.ba_worker) if self.config.mapping.pipelined_ba else None
+        self._pending: Optional[_PendingBA] = None
 
     # ------------------------------------------------------------------------------ public surface
     @property
@@ -149,9 +178,33 @@ class VisualOdometry:
         return out
 
     def finish(self) -> None:
-        """Release the keyframes still in the map (their final poses) to `pop_keyframes`."""
-        self._retire(self.map.keyframe_list())
-        self.map.keyframes.clear()
+        """Apply a pending local BA, stop the worker, and release the keyframes still in the map
+        (their final poses) to `pop_keyframes`. If the worker fails, the keyframe frame's pose-only
+        pose is written, the keyframes released and the SolverError raised."""
+        try:
+            if self._pending is not None:
+                t0 = time.perf_counter()
+                try:
+                    self._apply_pending()
+                finally:
+                    self.timings["mapping"] += time.perf_counter() - t0
+        finally:
+            self.close()
+            self._retire(self.map.keyframe_list())
+            self.map.keyframes.clear()
+
+    def close(self) -> None:
+        """Stop the mapping worker, if any (idempotent; `finish` calls it)."""
+        if self._worker is not None:
+            self._worker.close()
+
+    def worker_report(self) -> Optional[dict]:
+        """The pipelined BA's worker: kind, seconds from launch to ready (process; None before its
+        first result), seconds spent pickling / piping jobs and answers; None without a worker."""
+        if self._worker is None:
+            return None
+        return {"kind": self._worker.kind, "start_s": self._worker.started_s, "transfer_s": self._worker.transfer_s,
+                "jobs": self.counters["ba_jobs"]}
 
     def process(self, frame) -> Optional[np.ndarray]:
         """Process one `Frame` (timestamp, image, index); returns its T_wc (4, 4) or None."""
@@ -487,6 +540,11 @@ class VisualOdometry:
         self.tracks.update(tf.uv_d[keep], tf.uv[keep], tf.cov[keep], tf.info[keep])
         self._set_last(cur.index, T)
         self._since_kf += 1
+        if self._pending is not None:  # the fixed point where a pipelined BA is applied
+            t0 = time.perf_counter()
+            self._apply_pending()
+            self.timings["mapping"] += time.perf_counter() - t0
+            T = self._T_last
         n_mapped = int(self.tracks.mapped.sum())
         baseline = np.linalg.norm(tri.camera_centre(T) - newest.centre) / max(self._median_depth(T), 1e-9)
         if lm.need_keyframe(self.config.mapping, self._since_kf, n_mapped, self._mapped_at_kf, len(self.tracks),
@@ -495,10 +553,12 @@ class VisualOdometry:
             self._keyframe(cur)
             self.timings["mapping"] += time.perf_counter() - t0
             self._mapped_at_kf = int(self.tracks.mapped.sum())
-        self._emit(cur.index, cur.timestamp, self._T_last)
+        if self._pending is None or self._pending.index != cur.index:  # else: written after its BA
+            self._emit(cur.index, cur.timestamp, self._T_last)
 
     def _keyframe(self, cur: _Frame) -> None:
-        """Insert a keyframe at the current frame and run local mapping synchronously."""
+        """Insert a keyframe at the current frame and run local mapping (the BA synchronously, or
+        handed to the worker with ``mapping.pipelined_ba``)."""
         cfg_m, tr, m = self.config.mapping, self.tracks, self.map
         self.counters["keyframes"] += 1
         self._since_kf = 0
@@ -508,23 +568,75 @@ class VisualOdometry:
         tr.point_id[np.searchsorted(tr.track_id, new.track_ids)] = kf.point_id[r]
         if len(new.rejected_tracks):
             tr.keep(~np.isin(tr.track_id, new.rejected_tracks))
-        ba = lm.local_bundle_adjustment(m, kf, self.K, cfg_m)
+        if self._worker is None:
+            ba = lm.local_bundle_adjustment(m, kf, self.K, cfg_m)
+            # the current frame's pose is the keyframe's (refined). A track whose observation here
+            # was a BA outlier keeps its point: its next keyframe row measures the point again
+            self._T_last = kf.T_cw
+            self._after_local_ba(kf, ba)
+        else:
+            problem = lm.prepare_local_ba(m, kf, self.K, cfg_m)
+            if problem is None:
+                self._after_local_ba(kf, None)
+            else:
+                self._worker.submit(problem.job)
+                self.counters["ba_jobs"] += 1
+                self._pending = _PendingBA(kf.id, cur.index, cur.timestamp, kf.T_cw.copy(), problem)
+        self._rebase(cur)
+        self._append_new_rows(kf)
+
+    def _after_local_ba(self, kf, ba: Optional[lm.LocalBAResult]) -> None:
+        """What follows keyframe `kf`'s local BA (or its absence, ba None): statistics, point
+        culling, old keyframes leaving the map."""
+        cfg_m, tr, m = self.config.mapping, self.tracks, self.map
         if ba is not None:
             self.counters["ba_outliers"] += ba.n_outliers
             self.timings["local_ba"] += ba.time_s
-        # the current frame's pose is the keyframe's (refined). A track whose observation here was a
-        # BA outlier keeps its point: its next keyframe row measures the point again
-        self._T_last = kf.T_cw
         removed = m.cull_points(kf.id, cfg_m.cull_found_ratio, tr.point_id[tr.point_id >= 0])
         tr.point_id[np.isin(tr.point_id, removed)] = -1
         self._retire(m.forget_old_keyframes())
-        self._rebase(cur)
-        self._append_new_rows(kf)
+
+    def _take_pending(self):
+        """(pending BA, the worker's result) after waiting for it; on a worker failure the keyframe
+        frame's row is written with its pose-only pose and the SolverError raised."""
+        p, self._pending = self._pending, None
+        t0 = time.perf_counter()
+        try:
+            return p, self._worker.result()
+        except Exception:
+            self._emit(p.index, p.timestamp, p.T_kf)
+            raise
+        finally:
+            self.timings["ba_wait"] += time.perf_counter() - t0
+
+    def _apply_pending(self) -> None:
+        """Apply the pending local BA (by id), cull, write the keyframe frame's row with the refined
+        pose, and move the newest tracked frame's pose (if it is a later frame, tracked against the
+        pre-BA map) with the keyframe's correction, keeping its pose relative to the keyframe."""
+        p, out = self._take_pending()
+        kf = self.map.keyframes[p.kf_id]
+        ba = lm.apply_local_ba(self.map, p.problem, out)
+        self._after_local_ba(kf, ba)
+        self._emit(p.index, p.timestamp, kf.T_cw)
+        if self._last_index == p.index:
+            self._T_last = kf.T_cw
+            return
+        if self._before_index == p.index:
+            self._T_before = kf.T_cw
+        self._T_last = orthonormalised(self._T_last @ se3_inverse(p.T_kf) @ kf.T_cw)
+
+    def _discard_pending(self) -> None:
+        """Wait for a pending local BA and drop its result (tracking was lost): the keyframe frame
+        keeps its pose-only pose."""
+        if self._pending is not None:
+            p, _ = self._take_pending()
+            self._emit(p.index, p.timestamp, p.T_kf)
 
     def _lost(self, cur: _Frame, reason: str) -> None:
         """Tracking failed at `cur`: retire the map and initialise anew from the last tracked frame."""
         log.info("frame %d: tracking lost (%s); re-initialising from frame %d", cur.index, reason, self._last_index)
         self.counters["losses"] += 1
+        self._discard_pending()
         self._retire(self.map.keyframe_list())
         self.map = Map(self.config.mapping.max_keyframes)
         self.state = INITIALISING

@@ -5,11 +5,13 @@ Writes into ``out``:
   flushed line by line (a crash keeps every pose written);
 - ``keyframes.txt``: TUM, the final pose of each keyframe, written when it leaves the map;
 - ``run.json``: settings, versions, per-stage timings, frames tracked / lost, ``frame_indices`` (the
-  sequence index of each trajectory row), ``frames_total``, covariance statistics; rewritten every
+  sequence index of each trajectory row), ``frames_total``, covariance statistics, the pipelined
+  BA's worker (``mapping_worker``: start-up and transfer seconds; null when off); rewritten every
   ``config.output.json_every`` frames and at the end (atomically: a reader never sees half a file).
 
 SIGTERM and Ctrl-C stop the loop after the current frame; the outputs are then completed as at a
-normal end, with ``status`` "interrupted". A frame that cannot be read is skipped and logged; its
+normal end, with ``status`` "interrupted" (a pipelined BA still pending is applied and its worker
+stopped, so the last keyframe's row is written). A frame that cannot be read is skipped and logged; its
 index is listed in ``skipped_frame_indices``.
 """
 from __future__ import annotations
@@ -138,6 +140,7 @@ class Runner:
             "fps_with_loading": wall_fps,
             "real_time_factor": wall_fps / rate if np.isfinite(rate) else None,
             "covariance": {"mode": self.config.frontend.covariance, **vo.statistics()},
+            "mapping_worker": vo.worker_report(),
         }
 
     def run(self) -> dict:
@@ -192,13 +195,18 @@ class Runner:
                 self.status = "interrupted"
                 log.warning("interrupted: stopping after frame %d", self.processed_until)
             finally:
-                vo.finish()
-                flush()
-                self.wall_s = time.perf_counter() - t_start
-                if self.status == "running":
+                try:
+                    vo.finish()  # applies a pipelined BA still pending, stops its worker
+                except BaseException:
                     self.status = "failed"
-                summary = self._summary(vo, kf_count)
-                _write_json(json_path, summary)
+                    raise
+                finally:
+                    flush()
+                    self.wall_s = time.perf_counter() - t_start
+                    if self.status == "running":
+                        self.status = "failed"
+                    summary = self._summary(vo, kf_count)
+                    _write_json(json_path, summary)
         return summary
 
 
