@@ -308,3 +308,21 @@ def test_runner_writes_every_frame_in_order_with_the_worker_report(tmp_path):
     assert summary["frame_indices"] == list(range(50)) and len(T) == 50 and np.all(np.diff(t) > 0)
     assert summary["mapping_worker"]["kind"] == "thread"
     assert "ba_wait" in summary["timings_ms_per_frame"]
+
+
+def test_ctrl_c_mid_run_still_writes_every_frame_done(tmp_path):
+    world = GeometricWorld(60, seed=0)
+    seq = geometric_sequence(world)
+    base = seq.loader
+
+    def interrupted(i):
+        if i == 35:
+            raise KeyboardInterrupt
+        return base(i)
+
+    seq.loader = interrupted
+    summary = run_sequence(seq, tmp_path, config_from_dict(pipelined()), quiet=True, tracker=OracleTracker(world))
+    t, T = read_trajectory(tmp_path / "trajectory.txt")
+    assert summary["status"] == "interrupted"
+    assert summary["frame_indices"] == list(range(35)) and len(T) == 35
+    assert summary["mapping_worker"]["jobs"] > 0

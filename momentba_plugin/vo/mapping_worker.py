@@ -121,20 +121,18 @@ def _receive(fd: int, deadline: float | None) -> bytes:
 
 
 def _stop_process(proc: subprocess.Popen) -> None:
-    """Close the child's stdin (it exits), wait for it; kill it if it does not go within 5 s."""
-    if proc.poll() is not None:
-        return
-    try:
-        proc.stdin.close()
-    except OSError:
-        pass
+    """Close both pipes (the child exits at the end of its stdin, or when it cannot write an answer
+    nobody reads), wait for it; kill it if it does not go within 5 s."""
+    for pipe in (proc.stdin, proc.stdout):
+        try:
+            pipe.close()
+        except OSError:
+            pass
     try:
         proc.wait(timeout=5.0)
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
-    finally:
-        proc.stdout.close()
 
 
 class ProcessWorker:
@@ -223,19 +221,23 @@ def serve() -> None:
 
     out = sys.stdout.buffer
     fd = sys.stdin.fileno()
-    _send(out, time.time())
-    while True:
-        try:
-            data = _receive(fd, None)
-        except EOFError:
-            return
-        t0 = time.perf_counter()  # the wait for the job is over once its bytes are here
-        job = pickle.loads(data)
-        t_in = time.perf_counter() - t0
-        try:
-            _send(out, ("ok", run_solver(job), t_in))
-        except Exception as exc:  # noqa: BLE001  (any failure goes back to the parent as a message)
-            _send(out, ("error", f"{type(exc).__name__}: {exc}", 0.0))
+    try:
+        _send(out, time.time())
+        while True:
+            try:
+                data = _receive(fd, None)
+            except EOFError:
+                return
+            t0 = time.perf_counter()  # the wait for the job is over once its bytes are here
+            job = pickle.loads(data)
+            t_in = time.perf_counter() - t0
+            try:
+                answer = ("ok", run_solver(job), t_in)
+            except Exception as exc:  # noqa: BLE001  (any failure goes back to the parent as a message)
+                answer = ("error", f"{type(exc).__name__}: {exc}", 0.0)
+            _send(out, answer)
+    except (BrokenPipeError, ConnectionResetError):
+        return  # the parent closed the pipes: stop
 
 
 WORKERS = {"process": ProcessWorker, "thread": ThreadWorker}

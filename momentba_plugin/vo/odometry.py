@@ -207,7 +207,8 @@ class VisualOdometry:
                 "jobs": self.counters["ba_jobs"]}
 
     def process(self, frame) -> Optional[np.ndarray]:
-        """Process one `Frame` (timestamp, image, index); returns its T_wc (4, 4) or None."""
+        """Process one `Frame` (timestamp, image, index); returns its T_wc (4, 4) when written in
+        this call, else None (see the module docstring)."""
         t0 = time.perf_counter()
         grey = _grey(frame.image)
         image = self.tracker.prepare(grey) if hasattr(self.tracker, "prepare") else grey
@@ -603,7 +604,7 @@ class VisualOdometry:
         t0 = time.perf_counter()
         try:
             return p, self._worker.result()
-        except Exception:
+        except BaseException:  # a failed worker, or Ctrl-C while waiting: the row is still written
             self._emit(p.index, p.timestamp, p.T_kf)
             raise
         finally:
