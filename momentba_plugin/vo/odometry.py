@@ -586,16 +586,19 @@ class VisualOdometry:
         self._rebase(cur)
         self._append_new_rows(kf)
 
-    def _after_local_ba(self, kf, ba: Optional[lm.LocalBAResult]) -> None:
+    def _after_local_ba(self, kf, ba: Optional[lm.LocalBAResult]) -> int:
         """What follows keyframe `kf`'s local BA (or its absence, ba None): statistics, point
-        culling, old keyframes leaving the map."""
+        culling, old keyframes leaving the map. Returns the number of live tracks whose point was
+        culled."""
         cfg_m, tr, m = self.config.mapping, self.tracks, self.map
         if ba is not None:
             self.counters["ba_outliers"] += ba.n_outliers
             self.timings["local_ba"] += ba.time_s
         removed = m.cull_points(kf.id, cfg_m.cull_found_ratio, tr.point_id[tr.point_id >= 0])
-        tr.point_id[np.isin(tr.point_id, removed)] = -1
+        unmapped = np.isin(tr.point_id, removed)
+        tr.point_id[unmapped] = -1
         self._retire(m.forget_old_keyframes())
+        return int(unmapped.sum())
 
     def _take_pending(self):
         """(pending BA, the worker's result) after waiting for it; on a worker failure the keyframe
@@ -617,7 +620,9 @@ class VisualOdometry:
         p, out = self._take_pending()
         kf = self.map.keyframes[p.kf_id]
         ba = lm.apply_local_ba(self.map, p.problem, out)
-        self._after_local_ba(kf, ba)
+        # the tracked-points reference of the keyframe decision counts after culling, as when the BA
+        # runs inside the keyframe step
+        self._mapped_at_kf -= self._after_local_ba(kf, ba)
         self._emit(p.index, p.timestamp, kf.T_cw)
         if self._last_index == p.index:
             self._T_last = kf.T_cw
