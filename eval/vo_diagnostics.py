@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-import momentba_plugin.vo.local_mapping as lm_module
+import momentba_plugin.ba.lm as lm_module  # the local BA calls lm.solve_ba through vo.mapping_worker.run_solver
 import momentba_plugin.vo.odometry as odo_module
 from momentba_plugin.commands.demo import rendered_sequence
 from momentba_plugin.geometry.correspondence import true_correspondences
@@ -97,10 +97,10 @@ def _patch_stages(pose_info: str, ba_info: str, log_pose: list, log_ba: list, vo
         log_pose.append((vo_ref[0].current, np.asarray(uv).copy(), inl.copy()))
         return T, inl
 
-    def ba(T, points, cam_idx, pt_idx, uv, info, K, **kw):
+    def ba(T_cw, points, cam_idx, pt_idx, uv, info, K, **kw):
         if ba_info == "constant":
             info = np.broadcast_to(np.eye(2), info.shape).copy()
-        res = orig_ba(T, points, cam_idx, pt_idx, uv, info, K, **kw)
+        res = orig_ba(T_cw, points, cam_idx, pt_idx, uv, info, K, **kw)
         log_ba.append((vo_ref[0].current, len(uv), int((~np.asarray(res.inliers, bool)).sum())))
         return res
 
