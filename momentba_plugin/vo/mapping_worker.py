@@ -44,6 +44,9 @@ DEFAULT_TIMEOUT_S = 120.0
 OUTPUT_FIELDS = ("T_cw", "points", "inliers", "cost_initial", "cost_final", "time_s")
 _HEADER = struct.Struct("<Q")  # message length in bytes, then a pickle
 _SINGLE_THREAD = {name: "1" for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+#: pipe capacity asked for (Linux; the default 64 KiB is below a TartanAir job's ~130 KiB, so
+#: sending would wait for the child to be scheduled and read)
+PIPE_BYTES = 1 << 20
 
 
 def run_solver(job: dict) -> dict:
@@ -120,6 +123,16 @@ def _receive(fd: int, deadline: float | None) -> bytes:
     return _read_exactly(fd, n, deadline)
 
 
+def _widen(pipe) -> None:
+    """Ask for PIPE_BYTES of capacity (silently kept as it is where the system refuses)."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(pipe.fileno(), fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+    except (ImportError, AttributeError, OSError):
+        pass
+
+
 def _stop_process(proc: subprocess.Popen) -> None:
     """Close both pipes (the child exits at the end of its stdin, or when it cannot write an answer
     nobody reads), wait for it; kill it if it does not go within 5 s."""
@@ -154,6 +167,8 @@ class ProcessWorker:
         self._proc = subprocess.Popen([sys.executable, "-c", code, str(Path(__file__).resolve())], env=env,
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, close_fds=True)
         self._finalizer = weakref.finalize(self, _stop_process, self._proc)
+        _widen(self._proc.stdin)
+        _widen(self._proc.stdout)
         self._ready = False
         self._busy = False
         self.started_s = None
