@@ -9,8 +9,9 @@ from setuptools import Extension, setup
 #: -O3, fused multiply-add contraction, no errno and no FP-exception flags from the maths (so that
 #: the selects in the loops vectorise); IEEE semantics otherwise: NaN / inf are detected, and the
 #: exp's rounding shifter must not be reassociated away (no -ffast-math). The kernel is compiled for
-#: AVX-512, AVX2 and SSE2 and picks one at load time (see _fastpeaks.c).
-COMPILE_ARGS = ["-O3", "-std=c99", "-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math", "-Wno-psabi"]
+#: AVX-512, AVX2 and SSE2 and picks one at load time (see _fastpeaks.c). -pthread: its helper threads.
+COMPILE_ARGS = ["-O3", "-std=c99", "-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math", "-Wno-psabi",
+                "-pthread"]
 
 setup(
     ext_modules=[
@@ -18,6 +19,7 @@ setup(
             "momentba_plugin.covariance._fastpeaks",
             sources=["momentba_plugin/covariance/_fastpeaks.c"],
             extra_compile_args=COMPILE_ARGS,
+            extra_link_args=["-pthread"],
             libraries=["m"],
             optional=True,
         )

@@ -260,17 +260,20 @@ def test_maps_wider_than_the_kernel_takes_use_torch(kernel_calls):
 
 
 def _fork_child(C, queue):
-    queue.put(float(covariance_from_response(C, **OPTS).Sigma.sum()))
+    helpers_before = fastpath.pool_helpers()
+    queue.put((helpers_before, float(covariance_from_response(C, **OPTS).Sigma.sum())))
 
 
 @pytest.mark.skipif("fork" not in __import__("multiprocessing").get_all_start_methods(), reason="no fork here")
-def test_a_forked_child_builds_its_own_thread_pool(kernel_calls, rng):
-    # the child inherits the pool object but not its worker threads: without a fresh pool it would hang
+def test_a_forked_child_starts_its_own_helper_threads(kernel_calls, rng):
+    # the child inherits the pool's state but not its helper threads: without the fork handler it would
+    # wait for helpers that do not exist
     import multiprocessing
 
     torch.set_num_threads(2)
-    C = gaussian_maps(rng, 2 * fastpath.MIN_MAPS_PER_THREAD)
-    expected = float(covariance_from_response(C, **OPTS).Sigma.sum())  # the parent's pool exists now
+    C = gaussian_maps(rng, 256)  # several chunks of maps: the helpers take part
+    expected = float(covariance_from_response(C, **OPTS).Sigma.sum())
+    assert fastpath.pool_helpers() >= 1  # the parent's helper exists now
     ctx = multiprocessing.get_context("fork")
     queue = ctx.Queue()
     child = ctx.Process(target=_fork_child, args=(C, queue))
@@ -279,4 +282,95 @@ def test_a_forked_child_builds_its_own_thread_pool(kernel_calls, rng):
     if child.exitcode is None:
         child.kill()
     assert child.exitcode == 0
-    assert queue.get(timeout=5) == pytest.approx(expected, rel=1e-6)
+    helpers_before, got = queue.get(timeout=5)
+    assert helpers_before == 0 and got == pytest.approx(expected, rel=1e-6)
+
+
+def tie_maps(rng, n, H, W):
+    """Maps of 0 with the maximum 2 in a random set of cells of the even rows and columns: tied over
+    many cells, in every lane and chunk, each isolated, so that the sub-pixel offset is exactly 0."""
+    C = torch.zeros(n, H, W)
+    grid = torch.from_numpy(rng.random((n, (H + 1) // 2, (W + 1) // 2)) < 0.3)
+    C[:, ::2, ::2] = 2.0 * grid
+    return C
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (3, 4), (4, 4), (5, 5), (1, 17), (8, 8), (9, 9), (41, 41), (17, 29)])
+def test_first_maximum_wins_on_every_map_size(monkeypatch, kernel_calls, rng, shape):
+    # sizes below, at and above one vector (16 cells) and one group (64), not multiples of either;
+    # ground truth: numpy's argmax (the first maximum)
+    H, W = shape
+    C = tie_maps(rng, 200, H, W)
+    n = H * W
+    C[0] = 0.0
+    C[0].view(-1)[0] = 2.0  # the max in the first cell only
+    C[1] = 0.0
+    C[1].view(-1)[n - 1] = 2.0  # in the last cell only (the tail of the scan)
+    C[2] = 0.0  # every cell tied
+    if n > 17 and W > 2:
+        C[3] = 0.0
+        C[3].view(-1)[[n - 17, n - 1]] = 2.0  # before and in the re-read last vector: the first of them
+        C[4] = 0.0
+        C[4].view(-1)[[2 * W + 2, 2]] = 2.0  # a tie in two lanes: the lower cell index wins
+    ref, got = both(monkeypatch, kernel_calls, lambda: locate_peaks(C))
+    first = torch.from_numpy(np.argmax(C.flatten(1).numpy(), axis=1))
+    assert torch.equal(got.mu, torch.stack([first % W, first // W], 1).float())
+    assert torch.equal(got.mu, ref.mu) and torch.equal(got.flags, ref.flags) and torch.equal(got.peak, ref.peak)
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (3, 4), (5, 5), (2, 40), (40, 2), (8, 8), (41, 41)])
+def test_full_step_on_small_and_thin_maps(monkeypatch, kernel_calls, rng, shape):
+    # maps narrower than a vector: the moment blocks read across rows and past the map's end
+    H, W = shape
+    C = (gaussian_maps if min(H, W) >= 3 else random_maps)(rng, 100, H, W)
+    valid = torch.rand(C.shape, generator=torch.Generator().manual_seed(5)) > 0.1
+    for mask in (None, valid):
+        ref, got = both(monkeypatch, kernel_calls, lambda: covariance_from_response(C, valid=mask, **OPTS))
+        assert_same_result(ref, got)
+
+
+def test_masked_cells_and_infinities_in_the_scan(monkeypatch, kernel_calls, rng):
+    C = random_maps(rng, 6)
+    valid = torch.ones(C.shape, dtype=torch.bool)
+    C[0, 3, 3], valid[0, 3, 3] = 9.0, False  # a masked cell above the max: ignored
+    C[1, 2, 2], C[1, 30, 30] = float("inf"), float("-inf")  # +inf and -inf, no NaN
+    C[2, 5, 5], C[2, 6, 6] = float("-inf"), float("nan")  # -inf, then a NaN: the NaN wins
+    C[3, 2, 2], C[3, 21, 23] = float("inf"), float("-inf")  # cells 84 and 884, one scan lane: its sum is NaN
+    C[4, 7, 7], valid[4, 7, 7] = float("nan"), False  # NaN in a masked cell only
+    C[5] = float("-inf")  # every cell -inf: no peak (index 0, -inf)
+    ref, got = both(monkeypatch, kernel_calls, lambda: locate_peaks(C, valid=valid))
+    torch.testing.assert_close(got.mu, ref.mu, **MU_TOL)
+    assert torch.equal(got.flags, ref.flags)
+    torch.testing.assert_close(got.peak, ref.peak, rtol=0, atol=0, equal_nan=True)
+    assert got.peak[0] < 9.0 and got.peak[1] == float("inf") and torch.isnan(got.peak[2])
+    assert got.peak[3] == float("inf") and not torch.isnan(got.peak[4]) and got.peak[5] == float("-inf")
+
+
+@pytest.mark.parametrize("n", [1, 31, 33, 101, 1000])
+def test_thread_counts_give_identical_results(kernel_calls, rng, n):
+    # chunks of maps shared by the caller and the helper threads; n not a multiple of the chunk,
+    # fewer maps than threads x chunk: every map is computed by the same code, bit for bit
+    C = random_maps(rng, n)
+    valid = torch.ones(C.shape, dtype=torch.bool)
+    valid[::7, :, :5] = False
+    results = []
+    for threads in (1, 2, 3, 8):
+        torch.set_num_threads(threads)
+        res = covariance_from_response(C, valid=valid, **OPTS)
+        results.append(torch.cat([res.mu.flatten(), res.Sigma.flatten(), res.flags.float()]))
+    torch.set_num_threads(2)
+    for other in results[1:]:
+        assert torch.equal(other, results[0])
+
+
+def test_calls_from_two_threads_at_once(kernel_calls, rng):
+    # one shared job at a time: a second caller runs its maps alone instead of waiting
+    from concurrent.futures import ThreadPoolExecutor
+
+    torch.set_num_threads(2)
+    maps = [random_maps(rng, 500) for _ in range(4)]
+    expected = [covariance_from_response(C, **OPTS).Sigma for C in maps]
+    with ThreadPoolExecutor(2) as ex:
+        for _ in range(5):
+            got = list(ex.map(lambda C: covariance_from_response(C, **OPTS).Sigma, maps))
+            assert all(torch.equal(a, b) for a, b in zip(got, expected))

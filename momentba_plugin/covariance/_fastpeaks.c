@@ -1,22 +1,26 @@
 /* Fused covariance kernel: response maps -> (sub-pixel peak, moment covariance, flags), float32.
  *
- * The compiled fast path of momentba_plugin.covariance (loaded by fastpath.py through ctypes; plain
- * C99 with GCC attributes, no Python.h, no OpenMP: fastpath.py splits the maps over its own
- * threads). Each map is visited while it sits in L1:
- *   1. max (first max wins), min and NaN over the valid cells, as exact integer reductions;
+ * The compiled fast path of momentba_plugin.covariance (loaded by fastpath.py through ctypes; C99
+ * with GNU extensions (attributes, vector types, atomics builtins) and POSIX threads; no Python.h,
+ * no OpenMP). Each map is visited while it sits in L1:
+ *   1. one pass for the max (first max wins), min and NaN over the valid cells;
  *   2. the 3x3 quadratic sub-pixel fit about the argmax (peak.py's formulas; BORDER_PEAK when the
  *      3x3 is cut by the edge or the mask, or holds a non-finite value: offset 0);
- *   3. E = exp(max(C/tau - cmax/tau, floor)) (0 outside valid) into a scratch buffer, then the
- *      nine windowed moments M[a][b] = sum_y g_y dy^a sum_x E g_x dx^b in blocks of 48 columns
+ *   3. one pass for the nine windowed moments M[a][b] = sum_y g_y dy^a sum_x E g_x dx^b, with
+ *      E = exp(max(C/tau - cmax/tau, floor)) (0 outside valid) computed as the cells are read
  *      (moments.py's window_basis: g normalised to 1 at the cell nearest mu, d in full-res px);
  *   4. flags and the closed-form eigenvalue clamp of spectral.py, in double.
  * The torch code in moments.py / peak.py / spectral.py is the reference; tests compare the two.
+ * mb_covariance splits the maps over a small persistent pool of threads (see "Threads" below).
  * Units: mu in map cells (x = column, y = row), Sigma / eigenvalues in full-resolution px^2.
  */
+#define _POSIX_C_SOURCE 200809L
 #include <math.h>
+#include <pthread.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+#include <time.h>
 
 /* x86-64 with GCC >= 11: the kernel is compiled three times (AVX-512 with 512-bit vectors, AVX2 +
  * FMA, baseline SSE2) and one is picked when the library loads (__builtin_cpu_supports). GCC's
@@ -36,110 +40,166 @@ enum { MB_LOCATE = 1, MB_MOMENTS = 2 };
 enum { P_INV_TAU, P_FLOOR, P_FLAT_SPAN, P_Z_MIN, P_INV2S2, P_CELL, P_EIG_MIN, P_EIG_MAX, P_REL_DEGEN, P_TINY, P_COUNT };
 
 #define MB_MAX_SIDE 1024 /* longest map side the kernel takes (fastpath.py checks it) */
-#define PAD 16           /* lanes of the partial sums (one AVX-512 vector) */
-#define COLS 48          /* columns per block of the window sums (3 AVX-512 vectors per row) */
+#define PAD 16           /* lanes of one vector, and width of a column block of the moment sums */
 
-#define AXIS_LEN (MB_MAX_SIDE + COLS) /* room for one axis of window factors, padded */
+#define AXIS_LEN (MB_MAX_SIDE + PAD) /* room for one axis of window factors, padded */
 
-/* n rounded up to whole blocks of COLS (the window factors are zero-padded to it) */
-static inline int padded(int n) { return (n + COLS - 1) / COLS * COLS; }
+/* n rounded up to whole blocks of PAD (the window factors are zero-padded to it) */
+static inline int padded(int n) { return (n + PAD - 1) / PAD * PAD; }
 
 /* version of mb_covariance's arguments and outputs: fastpath.py refuses a library built from another */
-#define MB_ABI 1
+#define MB_ABI 2
 int mb_abi(void) { return MB_ABI; }
 int mb_max_side(void) { return MB_MAX_SIDE; }
 int mb_param_count(void) { return P_COUNT; }
 
-/* exp(x) in float32 for x <= 88 (Cephes expf: x = n ln2 + r, |r| <= ln2/2, degree-7 polynomial in
- * r, 2^n through the exponent bits; ~2 ulp). Below -87.33 (where 2^n leaves the normal range) 0.
- * n = round(x / ln2) by the 1.5 * 2^23 shifter: the low bits of the shifted value are n, and
- * moved into the exponent field they make 2^n. Branch-free, so the loops calling it vectorise. */
-MB_INLINE float exp_nonpositive(float x)
+/* Vectors of PAD lanes (GCC / clang vector extensions): each instance lowers them to its own
+ * registers (one zmm, two ymm or four xmm). The hot loops are written with them rather than left to
+ * the auto-vectoriser, which vectorised the selects of the scan in some inlined copies and not in
+ * others. Comparisons give -1 / 0 lanes (vint); two of them combined with & or | make GCC 12 work
+ * lane by lane in the instances (target attributes), so every select takes one comparison. */
+typedef float vfloat __attribute__((vector_size(4 * PAD)));
+typedef int32_t vint __attribute__((vector_size(4 * PAD)));
+typedef uint8_t vbyte __attribute__((vector_size(PAD)));
+typedef uint16_t vshort __attribute__((vector_size(2 * PAD)));
+
+MB_INLINE vfloat load_floats(const float *p)
 {
-    const float lo = -87.33f, shifter = 12582912.0f;
-    float xc = x < lo ? lo : (x > 88.0f ? 88.0f : x);
-    float t = xc * 1.44269504088896341f + shifter;
-    float n = t - shifter;
-    float r = xc - n * 0.693359375f + n * 2.12194440e-4f;
-    float p = 1.9875691500e-4f;
-    p = p * r + 1.3981999507e-3f;
-    p = p * r + 8.3334519073e-3f;
-    p = p * r + 4.1665795894e-2f;
-    p = p * r + 1.6666665459e-1f;
-    p = p * r + 5.0000001201e-1f;
-    p = p * r * r + r + 1.0f;
-    int32_t bits;
-    memcpy(&bits, &t, sizeof bits);
-    bits = (int32_t)((uint32_t)bits << 23) + 0x3F800000;
-    float scale;
-    memcpy(&scale, &bits, sizeof scale);
-    return x < lo ? 0.0f : p * scale;
+    vfloat x;
+    memcpy(&x, p, sizeof x);
+    return x;
 }
 
-/* float bits -> int32 with the same order (NaN with the sign bit clear above +inf, with it set below
- * -inf; -0 as +0), so that max / min / argmax are integer reductions, which vectorise exactly. The
- * map is an involution on everything but -0. */
-typedef int32_t i32_alias __attribute__((may_alias));
-MB_INLINE int32_t order_key(int32_t b) { return b == INT32_MIN ? 0 : b ^ ((b >> 31) & 0x7FFFFFFF); }
-MB_INLINE float key_value(int32_t k)
+/* -1 on the lanes whose mask byte is set, 0 elsewhere (widened in two steps: GCC 12 scalarises a
+ * direct 8 -> 32 bit conversion) */
+MB_INLINE vint load_valid(const uint8_t *p)
 {
-    int32_t b = k ^ ((k >> 31) & 0x7FFFFFFF);
-    float f;
-    memcpy(&f, &b, sizeof f);
-    return f;
+    vbyte b;
+    memcpy(&b, p, sizeof b);
+    return __builtin_convertvector(__builtin_convertvector(b, vshort), vint) != 0;
 }
 
-/* Max (first max wins), min and NaN over the valid cells of one map of n cells: one pass for the
- * max and min keys, one for the first cell holding the max. A NaN in a valid cell -> nan and the
- * first such cell (numpy's argmax); idx = 0 when every valid cell is -inf or none is valid (as
- * peak.argmax_2d gives). */
+/* v + i, or NULL for no mask */
+MB_INLINE const uint8_t *mask_at(const uint8_t *v, int64_t i) { return v ? v + i : NULL; }
+
+MB_INLINE vfloat select_f(vint m, vfloat a, vfloat b) { return (vfloat)((m & (vint)a) | (~m & (vint)b)); }
+MB_INLINE vint select_i(vint m, vint a, vint b) { return (m & a) | (~m & b); }
+MB_INLINE vfloat splat_f(float x) { return (vfloat){ 0 } + x; }
+MB_INLINE vint splat_i(int32_t x) { return (vint){ 0 } + x; }
+/* 0, 1, ..., PAD - 1 (a literal: GCC builds a vector filled in a loop one lane at a time) */
+#define LANE_INDEX ((vint){ 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15 })
+_Static_assert(PAD == 16, "LANE_INDEX lists PAD lanes");
+
+/* 2^y in float32 for y in [-126, 128) (a normal result; callers clamp y into that range): y = n + f,
+ * n = round(y), |f| <= 1/2, a degree-5 polynomial for 2^f (fitted for relative error on
+ * [-1/2, 1/2]: 2.1e-7 with float32 FMA evaluation) times 2^n made in the exponent bits. n comes
+ * from the 1.5 * 2^23 + 127 shifter: y + shifter holds n + 127 in its low mantissa bits, which
+ * shifted by 23 are the biased exponent of 2^n. */
+MB_INLINE vfloat exp2_normal(vfloat y)
+{
+    const float shifter = 12583039.0f; /* 1.5 * 2^23 + 127 */
+    vfloat t = y + shifter;
+    vfloat f = y - (t - shifter);
+    vfloat p = f * 1.3276471e-3f + 9.6755419e-3f;
+    p = p * f + 5.5507131e-2f;
+    p = p * f + 2.4022120e-1f;
+    p = p * f + 6.9314694e-1f;
+    p = p * f + 1.0f;
+    return p * (vfloat)((vint)t << 23);
+}
+
+#define LOG2E 1.44269504088896341
+#define EXP2_MIN -126.0f /* smallest argument of exp2_normal */
+
+/* Max (first max wins), min and NaN over the valid cells of one map of n cells (numpy's argmax: a
+ * valid NaN wins, the first one). idx = 0 and max = -inf when every valid cell is -inf or none is
+ * valid (as peak.argmax_2d gives). One pass over SCAN_WAYS independent sets of lanes; each lane
+ * keeps its max, the first cell holding it (strict > : a later equal value never replaces it), its
+ * min, and the sum of its cells. A NaN never wins a comparison, but it makes the sum NaN (so does
+ * +inf meeting -inf, or an overflow to both: then an exact search decides). A masked-out cell
+ * enters as -inf to the max, +inf to the min and 0 to the sum. */
 typedef struct { float max, min; int64_t idx; int nan; } map_stats;
+#define SCAN_WAYS 4 /* lane sets: enough to hide the latency of compare-and-select */
 
-MB_INLINE map_stats scan_map(const float *c, const uint8_t *v, int32_t n)
+typedef struct { vfloat hi, lo, sum; vint at; } scan_lanes;
+
+/* the lanes updated with the PAD cells c[0..PAD) (masked: mask bytes v), cell indices `at` */
+MB_INLINE void scan_vector(scan_lanes *s, const float *c, const uint8_t *v, int masked, vint at)
 {
-    const i32_alias *cb = (const i32_alias *)c;
-    int32_t kmax = INT32_MIN, kmin = INT32_MAX;
-    if (v) {
-        for (int32_t i = 0; i < n; i++) {
-            int32_t k = order_key(cb[i]), m = -(int32_t)(v[i] != 0); /* m: all ones on valid cells */
-            int32_t hi = (k & m) | (INT32_MIN & ~m), lo = (k & m) | (INT32_MAX & ~m);
-            kmax = hi > kmax ? hi : kmax;
-            kmin = lo < kmin ? lo : kmin;
+    vfloat x = load_floats(c), x_hi = x, x_lo = x, x_sum = x;
+    if (masked) {
+        vint ok = load_valid(v);
+        x_hi = select_f(ok, x, splat_f(-INFINITY));
+        x_lo = select_f(ok, x, splat_f(INFINITY));
+        x_sum = select_f(ok, x, splat_f(0.0f));
+    }
+    vint up = x_hi > s->hi;
+    s->hi = select_f(up, x_hi, s->hi);
+    s->at = select_i(up, at, s->at);
+    s->lo = select_f(x_lo < s->lo, x_lo, s->lo);
+    s->sum += x_sum;
+}
+
+MB_INLINE map_stats scan_map(const float *c, const uint8_t *v, int masked, int32_t n)
+{
+    scan_lanes w[SCAN_WAYS];
+    for (int k = 0; k < SCAN_WAYS; k++)
+        w[k] = (scan_lanes){ splat_f(-INFINITY), splat_f(INFINITY), splat_f(0.0f), splat_i(0) };
+    int32_t i = 0;
+    vint at = LANE_INDEX; /* cell indices of the lanes at i */
+    for (; i + SCAN_WAYS * PAD <= n; i += SCAN_WAYS * PAD, at += SCAN_WAYS * PAD)
+        for (int k = 0; k < SCAN_WAYS; k++)
+            scan_vector(&w[k], c + i + k * PAD, mask_at(v, i + k * PAD), masked, at + k * PAD);
+    for (; i + PAD <= n; i += PAD, at += PAD)
+        scan_vector(&w[0], c + i, mask_at(v, i), masked, at);
+    if (i < n && n >= PAD) /* the last n % PAD cells: the map's last PAD cells again (max, min, NaN and
+                              first index do not mind a cell seen twice) */
+        scan_vector(&w[1], c + n - PAD, mask_at(v, n - PAD), masked, at - (PAD - (n - i)));
+    for (int j = 0; i < n && n < PAD; i++, j++) { /* a map of fewer than PAD cells, one by one */
+        float x = c[i];
+        int ok = !masked || v[i];
+        if (ok && x > w[0].hi[j]) {
+            w[0].hi[j] = x;
+            w[0].at[j] = i;
         }
-    } else {
-        for (int32_t i = 0; i < n; i++) {
-            int32_t k = order_key(cb[i]);
-            kmax = k > kmax ? k : kmax;
-            kmin = k < kmin ? k : kmin;
+        w[0].lo[j] = ok && x < w[0].lo[j] ? x : w[0].lo[j];
+        w[0].sum[j] += ok ? x : 0.0f;
+    }
+    for (int k = 1; k < SCAN_WAYS; k++) { /* merged lane by lane: the larger max, or the first of a tie */
+        scan_lanes *a = &w[0], *b = &w[k];
+        vint b_first = b->at < a->at; /* (no masks combined with & or |: GCC 12 then goes lane by lane) */
+        vfloat hi1 = select_f(b_first, b->hi, a->hi), hi2 = select_f(b_first, a->hi, b->hi);
+        vint at1 = select_i(b_first, b->at, a->at), at2 = select_i(b_first, a->at, b->at);
+        vint second = hi2 > hi1;
+        a->hi = select_f(second, hi2, hi1);
+        a->at = select_i(second, at2, at1);
+        a->lo = select_f(b->lo < a->lo, b->lo, a->lo);
+        a->sum += b->sum;
+    }
+    map_stats s = { -INFINITY, INFINITY, 0, 0 };
+    int sum_nan = 0;
+    for (int j = 0; j < PAD; j++) {
+        s.max = w[0].hi[j] > s.max ? w[0].hi[j] : s.max;
+        s.min = w[0].lo[j] < s.min ? w[0].lo[j] : s.min;
+        sum_nan |= w[0].sum[j] != w[0].sum[j];
+    }
+    if (sum_nan) { /* rare: the first valid NaN, if there is one, wins */
+        for (i = 0; i < n && !((!masked || v[i]) && c[i] != c[i]); i++)
+            ;
+        if (i < n) {
+            s.nan = 1;
+            s.idx = i;
+            s.max = c[i];
+            return s;
         }
     }
-    const int32_t key_pinf = order_key(0x7F800000), key_ninf = order_key((int32_t)0xFF800000);
-    map_stats s = { -INFINITY, key_value(kmin), 0, kmax > key_pinf || kmin < key_ninf };
-    if (s.nan) { /* rare: the first valid NaN wins */
-        for (int32_t i = 0; i < n; i++)
-            if ((!v || v[i]) && c[i] != c[i]) {
-                s.idx = i;
-                s.max = c[i];
-                break;
-            }
+    if (s.max == -INFINITY) /* all valid cells -inf, or none valid */
         return s;
-    }
-    if (kmax <= key_ninf) /* all valid cells -inf, or none valid */
-        return s;
-    s.max = key_value(kmax);
-    int32_t first = n; /* invalid cells never hold kmax: their key is below every valid one */
-    if (v) {
-        for (int32_t i = 0; i < n; i++) {
-            int32_t at = (v[i] && order_key(cb[i]) == kmax) ? i : n;
-            first = at < first ? at : first;
-        }
-    } else {
-        for (int32_t i = 0; i < n; i++) {
-            int32_t at = order_key(cb[i]) == kmax ? i : n;
-            first = at < first ? at : first;
-        }
-    }
+    int32_t first = n;
+    for (int j = 0; j < PAD; j++)
+        first = w[0].hi[j] == s.max && w[0].at[j] < first ? w[0].at[j] : first;
     s.idx = first;
+    s.max = c[first]; /* the first max's own value (-0 or +0 where they tie) */
     return s;
 }
 
@@ -192,77 +252,96 @@ MB_INLINE int subpixel_offset(const float *c, const uint8_t *v, int H, int W, in
 }
 
 /* Window factors along one axis (moments.py's window_basis): g = exp((d_near^2 - d^2) inv2s2),
- * d = (i - m) cell, rows (g, g d, g d^2) into out[0..2][0..n), 0 from n to the next multiple of PAD. */
+ * d = (i - m) cell, rows (g, g d, g d^2) into out[0..2][0..n), 0 from n to padded(n). g is 0 where
+ * its exponent (base 2) is below EXP2_MIN, as float32's exp is below the normal range. */
 MB_INLINE void window_axis(double m, int n, double cell, double inv2s2, float out[3][AXIS_LEN])
 {
     double near = nearbyint(m); /* round half to even, as torch.round */
     near = near < 0.0 ? 0.0 : (near > n - 1 ? n - 1 : near);
     double dn = (near - m) * cell;
-    float base = (float)(dn * dn * inv2s2), mf = (float)m, cf = (float)cell, k = (float)inv2s2;
-    for (int i = 0; i < padded(n); i++) {
-        float d = ((float)i - mf) * cf;
-        float g = i < n ? exp_nonpositive(base - d * d * k) : 0.0f;
-        out[0][i] = g;
-        out[1][i] = g * d;
-        out[2][i] = g * d * d;
+    float base = (float)(dn * dn * inv2s2 * LOG2E), k = (float)(inv2s2 * LOG2E);
+    vfloat mf = splat_f((float)m), cf = splat_f((float)cell);
+    for (int i0 = 0; i0 < padded(n); i0 += PAD) {
+        vfloat d = (__builtin_convertvector(LANE_INDEX + i0, vfloat) - mf) * cf, y = base - d * d * k;
+        vint low = y < EXP2_MIN;
+        vfloat g = select_f(low, splat_f(0.0f), exp2_normal(select_f(low, splat_f(EXP2_MIN), y)));
+        vfloat gd = g * d, gdd = gd * d;
+        memcpy(out[0] + i0, &g, sizeof g);
+        memcpy(out[1] + i0, &gd, sizeof gd);
+        memcpy(out[2] + i0, &gdd, sizeof gdd);
     }
+    for (int i = n; i < padded(n); i++)
+        out[0][i] = out[1][i] = out[2][i] = 0.0f;
 }
 
-/* M[a][b] = sum_y gy[a][y] sum_x E[y][x] gx[b][x], E = exp(max(C inv_tau + shift, floor)) on valid
- * cells, 0 elsewhere; broken maps (NaN / empty) use E = 1 on valid cells, as moments.py does after
- * zeroing them. e_buf: scratch of H*W + PAD floats; gx zero from W up to padded(W). */
-MB_INLINE void window_moment_sums(const float *restrict c, const uint8_t *restrict v, int H, int W, float inv_tau,
-                                  float shift, float floor_, int broken, float gx[3][AXIS_LEN],
-                                  float gy[3][AXIS_LEN], float *restrict e_buf, double M[3][3])
+/* How window_moment_sums weighs a cell: E = 2^max(C scale + shift, floor) (0 outside valid), or
+ * E = 1 on every valid cell (NaN / empty maps, as moments.py does after zeroing them). */
+enum { E_EXP, E_EXP_MASKED, E_ONES, E_ONES_MASKED };
+
+/* col_a += g_a E for the PAD cells cr[0..PAD) of one block row (vr: their mask bytes) */
+MB_INLINE void add_block_row(const float *cr, const uint8_t *vr, int kind, float scale, float shift, float floor_,
+                             float g0, float g1, float g2, vfloat col[3])
 {
-    const int32_t n = H * W;
-    if (broken) {
-        for (int32_t i = 0; i < n; i++)
-            e_buf[i] = (!v || v[i]) ? 1.0f : 0.0f;
-    } else if (v) {
-        for (int32_t i = 0; i < n; i++) {
-            float l = c[i] * inv_tau + shift;
-            float e = exp_nonpositive(l < floor_ ? floor_ : l);
-            e_buf[i] = v[i] ? e : 0.0f;
-        }
+    vfloat e;
+    if (kind == E_ONES || kind == E_ONES_MASKED) {
+        e = splat_f(1.0f);
     } else {
-        for (int32_t i = 0; i < n; i++) {
-            float l = c[i] * inv_tau + shift;
-            e_buf[i] = exp_nonpositive(l < floor_ ? floor_ : l);
+        vfloat l = load_floats(cr) * scale + shift;
+        e = exp2_normal(select_f(l < floor_, splat_f(floor_), l));
+    }
+    if (kind == E_EXP_MASKED || kind == E_ONES_MASKED)
+        e = select_f(load_valid(vr), e, splat_f(0.0f));
+    col[0] += g0 * e;
+    col[1] += g1 * e;
+    col[2] += g2 * e;
+}
+
+/* M[a][b] = sum_y gy[a][y] sum_x E[y][x] gx[b][x] for one map c (H, W) (E: see the enum above;
+ * scale, shift and floor in log2 units: floor >= EXP2_MIN, and scale C + shift <= 0 on valid cells).
+ * Blocks of PAD columns: col_a[x] = sum_y gy[a][y] E[y][x0 + x], the exp computed as the block's
+ * rows are read, then acc_ab += col_a gx_b. A block's lanes past W read the next row's cells (or,
+ * past the map's end, a copy padded with pad_value, E = 1), which meet gx = 0.
+ * gx: zero from W up to padded(W). kind is a constant at every call: each kind compiles apart. */
+MB_INLINE void window_moment_sums(const float *c, const uint8_t *v, int H, int W, int kind, float scale, float shift,
+                                  float floor_, float pad_value, float gx[3][AXIS_LEN], float gy[3][AXIS_LEN],
+                                  double M[3][3])
+{
+    const int64_t n = (int64_t)H * W, tail_base = n - PAD;
+    float tail_c[2 * PAD];
+    uint8_t tail_v[2 * PAD];
+    for (int i = 0; i < 2 * PAD; i++) { /* cells [n - PAD, n), then padding */
+        int64_t cell = tail_base + i;
+        int inside = cell >= 0 && cell < n;
+        tail_c[i] = inside ? c[cell] : pad_value;
+        tail_v[i] = inside && v ? v[cell] : 0; /* read with the masked kinds only */
+    }
+    vfloat acc[3][3] = { { { 0 } } };
+    for (int x0 = 0; x0 < W; x0 += PAD) {
+        vfloat col[3] = { { 0 } };
+        /* rows y < y_in read PAD cells inside the map; the others read the padded tail copy */
+        int64_t y_in = n - PAD - x0 < 0 ? 0 : (n - PAD - x0) / W + 1;
+        y_in = y_in > H ? H : y_in;
+        for (int y = 0; y < y_in; y++) {
+            int64_t at = (int64_t)y * W + x0;
+            add_block_row(c + at, mask_at(v, at), kind, scale, shift, floor_, gy[0][y], gy[1][y], gy[2][y], col);
+        }
+        for (int y = (int)y_in; y < H; y++) {
+            int64_t at = (int64_t)y * W + x0 - tail_base;
+            add_block_row(tail_c + at, tail_v + at, kind, scale, shift, floor_, gy[0][y], gy[1][y], gy[2][y], col);
+        }
+        for (int b = 0; b < 3; b++) {
+            vfloat g = load_floats(gx[b] + x0);
+            for (int a = 0; a < 3; a++)
+                acc[a][b] += col[a] * g;
         }
     }
-    for (int i = 0; i < COLS; i++) /* the last row's padded tail reads these */
-        e_buf[n + i] = 0.0f;
-    /* Blocks of COLS columns: col_a[x] = sum_y gy[a][y] E[y][x0 + x] (a fixed-size block, kept in
-     * vector registers), then the nine sums over x of col_a gx_b. A block's tail (x0 + x >= W)
-     * reads the next row's cells, which meet gx = 0. */
     for (int a = 0; a < 3; a++)
-        for (int b = 0; b < 3; b++)
-            M[a][b] = 0.0;
-    for (int x0 = 0; x0 < W; x0 += COLS) {
-        float col0[COLS] = { 0 }, col1[COLS] = { 0 }, col2[COLS] = { 0 };
-        for (int y = 0; y < H; y++) {
-            const float *restrict er = e_buf + (int64_t)y * W + x0;
-            float g0 = gy[0][y], g1 = gy[1][y], g2 = gy[2][y];
-            for (int x = 0; x < COLS; x++) {
-                col0[x] += g0 * er[x];
-                col1[x] += g1 * er[x];
-                col2[x] += g2 * er[x];
-            }
+        for (int b = 0; b < 3; b++) {
+            double sum = 0.0;
+            for (int j = 0; j < PAD; j++)
+                sum += acc[a][b][j];
+            M[a][b] = sum;
         }
-        const float *col[3] = { col0, col1, col2 };
-        for (int a = 0; a < 3; a++)
-            for (int b = 0; b < 3; b++) {
-                float acc[PAD] = { 0 }; /* PAD partial sums: a vector accumulator */
-                for (int x = 0; x < COLS; x += PAD)
-                    for (int j = 0; j < PAD; j++)
-                        acc[j] += col[a][x + j] * gx[b][x0 + x + j];
-                double sum = 0.0;
-                for (int j = 0; j < PAD; j++)
-                    sum += acc[j];
-                M[a][b] += sum;
-            }
-    }
 }
 
 /* spectral.py's clamp_eigenvalues of S = [[a, b], [b, c]]: out (xx, xy, yx, yy), eig (major, minor). */
@@ -296,23 +375,19 @@ MB_INLINE void clamp_eigenvalues(double a, double b, double c, const double *p, 
     float *mean_offset, int32_t *flags
 #define MB_PASS C, valid, n, H, W, mode, params, mu, peak, peak_flags, Sigma, eig, raw, mean_offset, flags
 
-MB_INLINE int covariance_body(MB_ARGS)
+MB_INLINE void covariance_body(MB_ARGS)
 {
-    if (H > MB_MAX_SIDE || W > MB_MAX_SIDE || H < 1 || W < 1)
-        return -1;
     const int64_t cells = (int64_t)H * W;
-    const float inv_tau = (float)params[P_INV_TAU], floor_ = (float)params[P_FLOOR];
-    const float flat_span = (float)params[P_FLAT_SPAN];
+    const float scale = (float)(params[P_INV_TAU] * LOG2E), flat_span = (float)params[P_FLAT_SPAN];
+    const float floor2 = fmaxf((float)(params[P_FLOOR] * LOG2E), EXP2_MIN);
     float gx[3][AXIS_LEN], gy[3][AXIS_LEN];
-    float *e_buf = (mode & MB_MOMENTS) ? malloc(sizeof(float) * (cells + COLS)) : NULL; /* E of one map */
-    if ((mode & MB_MOMENTS) && !e_buf)
-        return -2;
     for (int64_t k = 0; k < n; k++) {
         const float *c = C + k * cells;
         const uint8_t *v = valid ? valid + k * cells : NULL;
         if (v && all_valid(v, cells))
             v = NULL; /* most maps are not cut by the image border: the cheaper unmasked loops */
-        map_stats s = scan_map(c, v, (int32_t)cells);
+        /* two inlined copies of the scan: the unmasked one compiles without the mask */
+        map_stats s = v ? scan_map(c, v, 1, (int32_t)cells) : scan_map(c, NULL, 0, (int32_t)cells);
         if (mode & MB_LOCATE) {
             double off[2];
             int border = subpixel_offset(c, v, H, W, s.idx, off);
@@ -325,11 +400,18 @@ MB_INLINE int covariance_body(MB_ARGS)
             continue;
         int nan_row = s.nan || s.max == INFINITY, empty_row = !s.nan && s.max == -INFINITY;
         int bad = nan_row || empty_row;
-        float cmax = bad ? 0.0f : s.max;
         double M[3][3];
         window_axis(mu[2 * k], W, params[P_CELL], params[P_INV2S2], gx);
         window_axis(mu[2 * k + 1], H, params[P_CELL], params[P_INV2S2], gy);
-        window_moment_sums(c, v, H, W, inv_tau, cmax * -inv_tau, floor_, bad, gx, gy, e_buf, M);
+        float shift = -s.max * scale;
+        if (bad && v)
+            window_moment_sums(c, v, H, W, E_ONES_MASKED, 0.0f, 0.0f, 0.0f, 0.0f, gx, gy, M);
+        else if (bad)
+            window_moment_sums(c, NULL, H, W, E_ONES, 0.0f, 0.0f, 0.0f, 0.0f, gx, gy, M);
+        else if (v)
+            window_moment_sums(c, v, H, W, E_EXP_MASKED, scale, shift, floor2, s.max, gx, gy, M);
+        else
+            window_moment_sums(c, NULL, H, W, E_EXP, scale, shift, floor2, s.max, gx, gy, M);
         double Z = M[0][0];
         int underflow = !(Z > params[P_Z_MIN]) && !bad;
         int flat = !bad && !underflow && (s.max - s.min) < flat_span;
@@ -353,19 +435,17 @@ MB_INLINE int covariance_body(MB_ARGS)
         flags[k] = (flat ? MB_FLAT : 0) | (nan_row ? MB_NAN : 0) | (empty_row ? MB_EMPTY : 0) |
                    (underflow ? MB_UNDERFLOW : 0) | (ev[0] >= (float)params[P_EIG_MAX] ? MB_CLAMPED_MAX : 0);
     }
-    free(e_buf);
-    return 0;
 }
 
 #ifdef MB_DISPATCH
-__attribute__((target("arch=x86-64-v4,prefer-vector-width=512"))) static int covariance_avx512(MB_ARGS)
+__attribute__((target("arch=x86-64-v4,prefer-vector-width=512"))) static void covariance_avx512(MB_ARGS)
 {
-    return covariance_body(MB_PASS);
+    covariance_body(MB_PASS);
 }
-__attribute__((target("arch=x86-64-v3"))) static int covariance_avx2(MB_ARGS) { return covariance_body(MB_PASS); }
-static int covariance_sse2(MB_ARGS) { return covariance_body(MB_PASS); }
+__attribute__((target("arch=x86-64-v3"))) static void covariance_avx2(MB_ARGS) { covariance_body(MB_PASS); }
+static void covariance_sse2(MB_ARGS) { covariance_body(MB_PASS); }
 
-typedef int (*covariance_fn)(MB_ARGS);
+typedef void (*covariance_fn)(MB_ARGS);
 static covariance_fn pick_instance(void)
 {
     __builtin_cpu_init();
@@ -387,20 +467,194 @@ int mb_instance(void)
     return instance == covariance_avx512 ? 3 : (instance == covariance_avx2 ? 2 : 1);
 }
 #else
+static void instance(MB_ARGS) { covariance_body(MB_PASS); }
 int mb_instance(void) { return 0; }
 #endif
+
+/* ---- Threads ----
+ * mb_covariance runs the maps in chunks of MB_CHUNK, taken in turn (an atomic counter) by the
+ * calling thread and by up to threads - 1 helpers from a pool that lives as long as the process.
+ * A helper that has finished a job spins for MB_SPIN_NS before it sleeps on a condition variable,
+ * so back-to-back calls hand off without a wake-up. The caller does not wait for helpers to start:
+ * it takes every chunk still left, so a helper that starts late (asleep, or its core busy with
+ * another process or torch's OpenMP workers) only does less. One job at a time: a call that finds
+ * the pool busy (a call from another thread) runs alone. A forked child starts with no helpers. */
+#define MB_CHUNK 32        /* maps per chunk (about 25 us of work for 41x41 maps) */
+#define MB_MAX_HELPERS 63
+#define MB_SPIN_NS 100000  /* a helper's wait for the next job before it sleeps */
+
+typedef struct {
+    const float *C;
+    const uint8_t *valid;
+    int64_t n;
+    int32_t H, W, mode;
+    const double *params;
+    float *mu, *peak;
+    int32_t *peak_flags;
+    float *Sigma, *eig, *raw, *mean_offset;
+    int32_t *flags;
+} job_args;
+
+static struct {
+    pthread_mutex_t lock, busy; /* lock: the fields below; busy: held by the caller of a shared job */
+    pthread_cond_t wake;
+    int helpers, sleeping;      /* helpers started, and asleep on wake */
+    uint64_t generation;        /* bumped for each job (read while spinning: atomic) */
+    int open, wanted, joined;   /* the job takes helpers; how many it wants; how many joined */
+    int running;                /* helpers inside the job (atomic) */
+    int64_t next;               /* first map of the next chunk (atomic) */
+    job_args job;
+} pool = { .lock = PTHREAD_MUTEX_INITIALIZER, .busy = PTHREAD_MUTEX_INITIALIZER, .wake = PTHREAD_COND_INITIALIZER };
+
+MB_INLINE void cpu_relax(void)
+{
+#if defined(__x86_64__) || defined(__i386__)
+    __builtin_ia32_pause();
+#endif
+}
+
+static double now_ns(void)
+{
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return 1e9 * (double)t.tv_sec + (double)t.tv_nsec;
+}
+
+/* maps [a, b) of the job: every array offset to map a */
+static void run_range(const job_args *j, int64_t a, int64_t b)
+{
+    const int64_t cells = (int64_t)j->H * j->W;
+#define MB_AT(p, per_map) ((p) ? (p) + a * (per_map) : NULL)
+    instance(j->C + a * cells, MB_AT(j->valid, cells), b - a, j->H, j->W, j->mode, j->params, MB_AT(j->mu, 2),
+             MB_AT(j->peak, 1), MB_AT(j->peak_flags, 1), MB_AT(j->Sigma, 4), MB_AT(j->eig, 2), MB_AT(j->raw, 4),
+             MB_AT(j->mean_offset, 2), MB_AT(j->flags, 1));
+#undef MB_AT
+}
+
+static void run_chunks(const job_args *j)
+{
+    for (;;) {
+        int64_t a = __atomic_fetch_add(&pool.next, MB_CHUNK, __ATOMIC_RELAXED);
+        if (a >= j->n)
+            return;
+        run_range(j, a, a + MB_CHUNK < j->n ? a + MB_CHUNK : j->n);
+    }
+}
+
+static void *helper_main(void *arg)
+{
+    uint64_t seen = (uint64_t)(uintptr_t)arg; /* the generation it was started in */
+    for (;;) {
+        double until = now_ns() + MB_SPIN_NS;
+        for (unsigned polls = 1; __atomic_load_n(&pool.generation, __ATOMIC_ACQUIRE) == seen; polls++) {
+            if (polls % 64 == 0 && now_ns() > until)
+                break;
+            cpu_relax();
+        }
+        pthread_mutex_lock(&pool.lock);
+        while (__atomic_load_n(&pool.generation, __ATOMIC_RELAXED) == seen) {
+            pool.sleeping++;
+            pthread_cond_wait(&pool.wake, &pool.lock);
+            pool.sleeping--;
+        }
+        seen = __atomic_load_n(&pool.generation, __ATOMIC_RELAXED);
+        int join = pool.open && pool.joined < pool.wanted;
+        job_args job = pool.job;
+        if (join) {
+            pool.joined++;
+            __atomic_add_fetch(&pool.running, 1, __ATOMIC_RELAXED);
+        }
+        pthread_mutex_unlock(&pool.lock);
+        if (join) {
+            run_chunks(&job);
+            __atomic_sub_fetch(&pool.running, 1, __ATOMIC_RELEASE);
+        }
+    }
+    return NULL;
+}
+
+/* a new helper (pool.lock held); 0 when the system refuses a thread */
+static int start_helper(void)
+{
+    pthread_t t;
+    pthread_attr_t attr;
+    if (pthread_attr_init(&attr) != 0)
+        return 0;
+    pthread_attr_setdetachstate(&attr, PTHREAD_CREATE_DETACHED);
+    uintptr_t generation = (uintptr_t)__atomic_load_n(&pool.generation, __ATOMIC_RELAXED);
+    int ok = pthread_create(&t, &attr, helper_main, (void *)generation) == 0;
+    pthread_attr_destroy(&attr);
+    return ok;
+}
+
+/* fork: no job is half-way (prepare takes both locks); the child has none of the helpers */
+static void before_fork(void)
+{
+    pthread_mutex_lock(&pool.busy);
+    pthread_mutex_lock(&pool.lock);
+}
+static void after_fork_parent(void)
+{
+    pthread_mutex_unlock(&pool.lock);
+    pthread_mutex_unlock(&pool.busy);
+}
+static void after_fork_child(void)
+{
+    pthread_mutex_unlock(&pool.lock);
+    pthread_mutex_unlock(&pool.busy);
+    pthread_cond_init(&pool.wake, NULL); /* no thread waits on it here */
+    pool.helpers = pool.sleeping = pool.running = pool.open = 0;
+}
+__attribute__((constructor)) static void setup_pool(void)
+{
+    pthread_atfork(before_fork, after_fork_parent, after_fork_child);
+}
+
+/* The helpers started so far (for the tests). */
+int mb_pool_helpers(void)
+{
+    pthread_mutex_lock(&pool.lock);
+    int helpers = pool.helpers;
+    pthread_mutex_unlock(&pool.lock);
+    return helpers;
+}
 
 /* Maps [0, n) of C (n, H, W) float32 row-major, valid (n, H, W) bytes or NULL. mode: MB_LOCATE
  * and/or MB_MOMENTS. mu (n, 2): written with MB_LOCATE, read otherwise. With MB_LOCATE: peak (n),
  * peak_flags (n, BORDER_PEAK). With MB_MOMENTS: Sigma, raw (n, 4), eig, mean_offset (n, 2),
  * flags (n; FLAT NAN EMPTY UNDERFLOW CLAMPED_MAX). params: see the P_ enum. Outputs a mode does not
- * write may be NULL. Returns 0; -1 when H or W is outside [1, MB_MAX_SIDE], -2 when out of memory.
- * Thread-safe (the caller runs disjoint ranges of maps on several threads). */
-int mb_covariance(MB_ARGS)
+ * write may be NULL. threads: the most threads to use, the caller's included (see "Threads").
+ * Returns 0, or -1 when H or W is outside [1, MB_MAX_SIDE]. Thread-safe. */
+int mb_covariance(MB_ARGS, int32_t threads)
 {
-#ifdef MB_DISPATCH
-    return instance(MB_PASS);
-#else
-    return covariance_body(MB_PASS);
-#endif
+    if (H > MB_MAX_SIDE || W > MB_MAX_SIDE || H < 1 || W < 1)
+        return -1;
+    job_args job = { C, valid, n, H, W, mode, params, mu, peak, peak_flags, Sigma, eig, raw, mean_offset, flags };
+    int64_t helpers = threads - 1, spare_chunks = (n - 1) / MB_CHUNK; /* no helper without a chunk for it */
+    helpers = helpers < spare_chunks ? helpers : spare_chunks;
+    helpers = helpers < MB_MAX_HELPERS ? helpers : MB_MAX_HELPERS;
+    if (helpers <= 0 || pthread_mutex_trylock(&pool.busy) != 0) {
+        run_range(&job, 0, n);
+        return 0;
+    }
+    pthread_mutex_lock(&pool.lock);
+    while (pool.helpers < helpers && start_helper())
+        pool.helpers++;
+    pool.job = job;
+    __atomic_store_n(&pool.next, 0, __ATOMIC_RELAXED);
+    pool.wanted = (int)helpers;
+    pool.joined = 0;
+    pool.open = 1;
+    __atomic_add_fetch(&pool.generation, 1, __ATOMIC_RELEASE);
+    if (pool.sleeping)
+        pthread_cond_broadcast(&pool.wake);
+    pthread_mutex_unlock(&pool.lock);
+    run_chunks(&job);
+    pthread_mutex_lock(&pool.lock);
+    pool.open = 0; /* helpers that wake from here on stay out */
+    pthread_mutex_unlock(&pool.lock);
+    while (__atomic_load_n(&pool.running, __ATOMIC_ACQUIRE)) /* the last chunks still running */
+        cpu_relax();
+    pthread_mutex_unlock(&pool.busy);
+    return 0;
 }

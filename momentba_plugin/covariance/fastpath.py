@@ -4,8 +4,9 @@ The kernel does, per float32 map and in one visit, what `peak.subpixel_peak` and
 `moments.window_moments` do in torch (argmax, 3x3 sub-pixel fit, the nine windowed moments, flags,
 eigenvalue clamp). The torch code stays the reference and the fallback: `eligible` says when the
 kernel may stand in for it (library built, MOMENTBA_NO_FASTPATH unset, CPU float32 contiguous maps,
-no autograd). The N maps are split into `torch.get_num_threads()` chunks, run on a persistent
-thread pool (ctypes releases the GIL during the call) and on the calling thread.
+no autograd). One call per batch: the library spreads the N maps over up to
+`torch.get_num_threads()` threads itself (its own persistent helper threads, chunks of maps taken in
+turn; ctypes releases the GIL during the call).
 
 The library is built by `pip install -e .` (setup.py, optional: without a compiler the torch path
 runs alone).
@@ -18,7 +19,6 @@ import logging
 import os
 import platform
 import threading
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import NamedTuple
 
@@ -32,17 +32,15 @@ log = logging.getLogger(__name__)
 ENV_DISABLE = "MOMENTBA_NO_FASTPATH"
 #: what `covariance` computes (bits of the kernel's mode argument)
 LOCATE, MOMENTS = 1, 2
-#: fewest maps per thread: below, the thread hand-off costs more than it saves
-MIN_MAPS_PER_THREAD = 64
 
 _LIB_NAME = "_fastpeaks"
 #: MB_ABI of the _fastpeaks.c this module was written for
-_ABI = 1
+_ABI = 2
 #: mb_instance() of the SSE2 instance, and of a build without instances (compilers other than GCC
 #: >= 11): on x86-64 both are baseline SSE2 code, 5.5 us per 41x41 map (slower than torch's ~3)
 _SSE2_ONLY, _PORTABLE = 1, 0
 _lock = threading.Lock()
-_state: dict = {}  # "lib": ctypes function or None, "max_side": int, "pool": (workers, executor)
+_state: dict = {}  # "lib": ctypes function or None, "max_side": int, "helpers": ctypes function
 
 
 class KernelParams(NamedTuple):
@@ -97,10 +95,11 @@ def _load():
         log.info("covariance fast path: baseline x86-64 build (no AVX2/FMA instance), slower than torch; using torch")
         return None
     _state["max_side"] = int(lib.mb_max_side())
+    _state["helpers"] = lib.mb_pool_helpers
     fn = lib.mb_covariance
     ptr = ctypes.c_void_p
     fn.argtypes = [ptr, ptr, ctypes.c_int64, ctypes.c_int32, ctypes.c_int32, ctypes.c_int32,
-                   ctypes.POINTER(ctypes.c_double)] + [ptr] * 8
+                   ctypes.POINTER(ctypes.c_double)] + [ptr] * 8 + [ctypes.c_int32]
     fn.restype = ctypes.c_int
     return fn
 
@@ -154,46 +153,17 @@ def covariance(C: torch.Tensor, valid: torch.Tensor | None, mode: int, params: K
     if N == 0:
         return out
     mu_buf = out["mu"] if mode & LOCATE else mu
-    # (tensor, bytes per map) of every pointer argument, in the C order
-    arrays = [(C, 4 * H * W), (valid, H * W), (mu_buf, 8), (out.get("peak"), 4), (out.get("peak_flags"), 4),
-              (out.get("Sigma"), 16), (out.get("eigvals"), 8), (out.get("raw"), 16), (out.get("mean_offset"), 8),
-              (out.get("flags"), 4)]
-    bases = [(t.data_ptr(), step) if t is not None else (None, 0) for t, step in arrays]
+    ptrs = [None if t is None else t.data_ptr() for t in (
+        C, valid, mu_buf, out.get("peak"), out.get("peak_flags"), out.get("Sigma"), out.get("eigvals"),
+        out.get("raw"), out.get("mean_offset"), out.get("flags"))]
     c_params = (ctypes.c_double * len(KernelParams._fields))(*(params or [0.0] * len(KernelParams._fields)))
-    fn = _kernel()
-
-    def run_chunk(a: int, b: int) -> int:
-        ptrs = [None if base is None else base + a * step for base, step in bases]
-        return fn(ptrs[0], ptrs[1], b - a, H, W, mode, c_params, *ptrs[2:])
-
-    threads = max(1, min(torch.get_num_threads(), N // MIN_MAPS_PER_THREAD))
-    bounds = [N * i // threads for i in range(threads + 1)]
-    if threads == 1:
-        codes = [run_chunk(0, N)]
-    else:
-        futures = [_pool(threads - 1).submit(run_chunk, a, b) for a, b in zip(bounds[1:-1], bounds[2:])]
-        codes = [run_chunk(0, bounds[1])] + [f.result() for f in futures]
-    if any(codes):
-        raise SolverError(f"covariance fast path: kernel returned {codes} for maps {tuple(C.shape)} "
-                          f"(-1: side outside [1, {_state['max_side']}], -2: out of memory)")
+    code = _kernel()(ptrs[0], ptrs[1], N, H, W, mode, c_params, *ptrs[2:], torch.get_num_threads())
+    if code:
+        raise SolverError(f"covariance fast path: kernel returned {code} for maps {tuple(C.shape)} "
+                          f"(side outside [1, {_state['max_side']}])")
     return out
 
 
-def _forget_pool_after_fork() -> None:
-    """A forked child inherits the pool object but not its threads: make it build its own."""
-    _state.pop("pool", None)
-
-
-os.register_at_fork(after_in_child=_forget_pool_after_fork)
-
-
-def _pool(workers: int) -> ThreadPoolExecutor:
-    """The persistent pool, (re)made when the number of workers asked for changes."""
-    with _lock:
-        current = _state.get("pool")
-        if current is None or current[0] != workers:
-            if current is not None:
-                current[1].shutdown(wait=False)
-            _state["pool"] = (workers, ThreadPoolExecutor(max_workers=workers, thread_name_prefix="momentba-cov"))
-        return _state["pool"][1]
-
+def pool_helpers() -> int:
+    """Helper threads the library has started so far in this process (0 in a fresh fork child)."""
+    return int(_state["helpers"]()) if built() else 0
