@@ -5,7 +5,7 @@
 Prints the machine load (`os.getloadavg`) and two markdown tables. The first sets the compiled fast
 path (covariance/_fastpeaks.c) against the torch path (MOMENTBA_NO_FASTPATH=1) for the full step
 on NCC maps: 1000 and 10000 maps, without and with the border mask, 1 and 2 threads, the two
-timed alternately in the same run. The second: per call the best of `repeats`
+timed alternately in the same run (best and median of `repeats`). The second: per call the best of `repeats`
 timings (each the mean of a few calls) and the median, and covariances per second (the default
 path: the fast one where it is built); two kinds of
 41x41 maps: smooth synthetic peaks (values >= -0.4) and NCC maps of a white-noise image pair (values
@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import ctypes
-import math
 import os
 import time
 
@@ -47,19 +46,19 @@ def timings(fn, repeats: int, inner: int) -> tuple[float, float]:
     return min(ts), float(np.median(ts))
 
 
-def paired_timings(fns, repeats: int, inner: int) -> list[float]:
-    """Best of `repeats` mean-of-`inner` timings (s) of each of fns, timed in turn within each repeat
-    (so that a change in machine load hits all of them alike)."""
+def paired_timings(fns, repeats: int, inner: int) -> list[tuple[float, float]]:
+    """(best, median) of `repeats` mean-of-`inner` timings (s) of each of fns, timed in turn within
+    each repeat (so that a change in machine load hits all of them alike)."""
     for fn in fns:
         fn()
-    best = [math.inf] * len(fns)
+    ts = [[] for _ in fns]
     for _ in range(repeats):
         for k, fn in enumerate(fns):
             t0 = time.perf_counter()
             for _ in range(inner):
                 fn()
-            best[k] = min(best[k], (time.perf_counter() - t0) / inner)
-    return best
+            ts[k].append((time.perf_counter() - t0) / inner)
+    return [(min(t), float(np.median(t))) for t in ts]
 
 
 def with_path(fast: bool, fn):
@@ -80,7 +79,8 @@ def with_path(fast: bool, fn):
 
 
 def fast_vs_torch(repeats: int) -> list[tuple]:
-    """(N, masked share or None, threads, torch best s, fast best s) of covariance_from_response on NCC maps."""
+    """(N, masked share or None, threads, torch (best, median) s, fast (best, median) s) of
+    covariance_from_response on NCC maps."""
     rows = []
     threads_before = torch.get_num_threads()
     with torch.inference_mode():
@@ -215,12 +215,13 @@ def main(argv=None) -> int:
           f"heap kept: {args.keep_heap}; fast path: {kernel_description()}; "
           f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} cores\n")
     if paired:
-        print("| covariance_from_response, NCC maps | N | border mask | threads | torch (ms) | fast (ms) "
-              "| speed-up | fast: covariances / s |\n| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |")
-        for n, share, threads, t_torch, t_fast in paired:
+        print("| covariance_from_response, NCC maps | N | border mask | threads | torch best (ms) | torch median "
+              "| fast best (ms) | fast median | speed-up (best) | fast: covariances / s (best) |\n"
+              "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+        for n, share, threads, (t_torch, m_torch), (t_fast, m_fast) in paired:
             mask = "none" if share is None else f"{share:.1%} cells masked"
-            print(f"| best of {args.repeats} | {n} | {mask} | {threads} | {t_torch * 1e3:.3f} | {t_fast * 1e3:.3f} "
-                  f"| {t_torch / t_fast:.2f}x | {n / t_fast:.3g} |")
+            print(f"| {args.repeats} repeats | {n} | {mask} | {threads} | {t_torch * 1e3:.3f} | {m_torch * 1e3:.3f} "
+                  f"| {t_fast * 1e3:.3f} | {m_fast * 1e3:.3f} | {t_torch / t_fast:.2f}x | {n / t_fast:.3g} |")
         print()
     print("| step | N | best (ms) | median (ms) | per match, best (us) | matches / s, best |")
     print("| --- | ---: | ---: | ---: | ---: | ---: |")
