@@ -70,6 +70,12 @@ def test_config_defaults_per_kind_and_mode():
     custom = config_from_dict({"frontend": {"kind": "learned", "calibration": {"magnitude_exponent": 1}}})
     assert custom.frontend.calibration_parameters()[0] == 1.0
     assert custom.frontend.calibration_parameters()[1:] == tuple(CALIBRATION["learned"].values())[1:]
+    # the identity is not applied at all (calibrated_covariance would return the input up to rounding)
+    assert CALIBRATION["ncc"] == {"magnitude_exponent": 1.0, "anisotropy_exponent": 1.0, "reference_px2": 1.0}
+    assert config_from_dict({"frontend": {"kind": "ncc"}}).frontend.calibration_parameters() is None
+    off = {"magnitude_exponent": 1, "anisotropy_exponent": 1, "reference_px2": 1}
+    assert config_from_dict({"frontend": {"kind": "learned", "calibration": off}}).frontend \
+        .calibration_parameters() is None
 
 
 @pytest.mark.parametrize("calibration, words", [

@@ -47,11 +47,13 @@ class FrontendConfig:
 
     def calibration_parameters(self) -> tuple | None:
         """(magnitude_exponent, anisotropy_exponent, reference_px2) applied to this front-end's
-        covariances, or None where they are used as the tracker gives them (constant, structure, orb)."""
+        covariances, or None where they are used as the tracker gives them (constant, structure, orb,
+        and the identity (1, 1, 1), ncc's default)."""
         if self.covariance not in ("anisotropic", "isotropic") or self.kind not in CALIBRATION:
             return None
         values = {**CALIBRATION[self.kind], **self.calibration}
-        return tuple(float(values[k]) for k in CALIBRATION_KEYS)
+        params = tuple(float(values[k]) for k in CALIBRATION_KEYS)
+        return None if params == (1.0, 1.0, 1.0) else params
 
 
 @dataclass
