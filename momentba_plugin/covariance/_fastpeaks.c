@@ -14,6 +14,7 @@
  * mb_covariance splits the maps over a small persistent pool of threads (see "Threads" below).
  * Units: mu in map cells (x = column, y = row), Sigma / eigenvalues in full-resolution px^2.
  */
+#ifndef MB_KERNEL_PASS /* ======== the library; the kernel instances are at the end ======== */
 #define _POSIX_C_SOURCE 200809L
 #include <math.h>
 #include <pthread.h>
@@ -23,9 +24,12 @@
 #include <time.h>
 
 /* x86-64 with GCC >= 11: the kernel is compiled three times (AVX-512 with 512-bit vectors, AVX2 +
- * FMA, baseline SSE2) and one is picked when the library loads (__builtin_cpu_supports). GCC's
- * target_clones gave neither FMA nor 512-bit vectors in its clones, hence the explicit instances.
- * Other compilers and CPUs get one portable build (mb_instance() = 0). */
+ * FMA, baseline SSE2), each with vectors of its registers' width, and one is picked when the library
+ * loads (__builtin_cpu_supports). The instances are this file's last part, included by itself once
+ * per instance under `#pragma GCC target` (see "Kernel instances"). GCC's target_clones gave neither
+ * FMA nor 512-bit vectors in its clones; one vector type 16 floats wide for all instances made GCC 12
+ * compare lane by lane in the narrower ones. Other compilers and CPUs get one portable build of
+ * 4-float vectors (mb_instance() = 0). */
 #if defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 11 && defined(__x86_64__) && !defined(MB_NO_DISPATCH)
 #define MB_DISPATCH 1
 #endif
@@ -40,12 +44,14 @@ enum { MB_LOCATE = 1, MB_MOMENTS = 2 };
 enum { P_INV_TAU, P_FLOOR, P_FLAT_SPAN, P_Z_MIN, P_INV2S2, P_CELL, P_EIG_MIN, P_EIG_MAX, P_REL_DEGEN, P_TINY, P_COUNT };
 
 #define MB_MAX_SIDE 1024 /* longest map side the kernel takes (fastpath.py checks it) */
-#define PAD 16           /* lanes of one vector, and width of a column block of the moment sums */
+#define MB_MAX_VL 16     /* the most float lanes of an instance's vectors */
+#define AXIS_LEN (MB_MAX_SIDE + MB_MAX_VL) /* room for one axis of window factors, padded */
 
-#define AXIS_LEN (MB_MAX_SIDE + PAD) /* room for one axis of window factors, padded */
+#define LOG2E 1.44269504088896341
+#define EXP2_MIN -126.0f /* smallest argument of exp2_normal */
 
-/* n rounded up to whole blocks of PAD (the window factors are zero-padded to it) */
-static inline int padded(int n) { return (n + PAD - 1) / PAD * PAD; }
+/* Max, min and NaN over a map's valid cells, and the first cell holding the max (scan_map) */
+typedef struct { float max, min; int64_t idx; int nan; } map_stats;
 
 /* version of mb_covariance's arguments and outputs: fastpath.py refuses a library built from another */
 #define MB_ABI 2
@@ -53,155 +59,9 @@ int mb_abi(void) { return MB_ABI; }
 int mb_max_side(void) { return MB_MAX_SIDE; }
 int mb_param_count(void) { return P_COUNT; }
 
-/* Vectors of PAD lanes (GCC / clang vector extensions): each instance lowers them to its own
- * registers (one zmm, two ymm or four xmm). The hot loops are written with them rather than left to
- * the auto-vectoriser, which vectorised the selects of the scan in some inlined copies and not in
- * others. Comparisons give -1 / 0 lanes (vint); two of them combined with & or | make GCC 12 work
- * lane by lane in the instances (target attributes), so every select takes one comparison. */
-typedef float vfloat __attribute__((vector_size(4 * PAD)));
-typedef int32_t vint __attribute__((vector_size(4 * PAD)));
-typedef uint8_t vbyte __attribute__((vector_size(PAD)));
-typedef uint16_t vshort __attribute__((vector_size(2 * PAD)));
-
-MB_INLINE vfloat load_floats(const float *p)
-{
-    vfloat x;
-    memcpy(&x, p, sizeof x);
-    return x;
-}
-
-/* -1 on the lanes whose mask byte is set, 0 elsewhere (widened in two steps: GCC 12 scalarises a
- * direct 8 -> 32 bit conversion) */
-MB_INLINE vint load_valid(const uint8_t *p)
-{
-    vbyte b;
-    memcpy(&b, p, sizeof b);
-    return __builtin_convertvector(__builtin_convertvector(b, vshort), vint) != 0;
-}
-
-/* v + i, or NULL for no mask */
-MB_INLINE const uint8_t *mask_at(const uint8_t *v, int64_t i) { return v ? v + i : NULL; }
-
-MB_INLINE vfloat select_f(vint m, vfloat a, vfloat b) { return (vfloat)((m & (vint)a) | (~m & (vint)b)); }
-MB_INLINE vint select_i(vint m, vint a, vint b) { return (m & a) | (~m & b); }
-MB_INLINE vfloat splat_f(float x) { return (vfloat){ 0 } + x; }
-MB_INLINE vint splat_i(int32_t x) { return (vint){ 0 } + x; }
-/* 0, 1, ..., PAD - 1 (a literal: GCC builds a vector filled in a loop one lane at a time) */
-#define LANE_INDEX ((vint){ 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15 })
-_Static_assert(PAD == 16, "LANE_INDEX lists PAD lanes");
-
-/* 2^y in float32 for y in [-126, 128) (a normal result; callers clamp y into that range): y = n + f,
- * n = round(y), |f| <= 1/2, a degree-5 polynomial for 2^f (fitted for relative error on
- * [-1/2, 1/2]: 2.1e-7 with float32 FMA evaluation) times 2^n made in the exponent bits. n comes
- * from the 1.5 * 2^23 + 127 shifter: y + shifter holds n + 127 in its low mantissa bits, which
- * shifted by 23 are the biased exponent of 2^n. */
-MB_INLINE vfloat exp2_normal(vfloat y)
-{
-    const float shifter = 12583039.0f; /* 1.5 * 2^23 + 127 */
-    vfloat t = y + shifter;
-    vfloat f = y - (t - shifter);
-    vfloat p = f * 1.3276471e-3f + 9.6755419e-3f;
-    p = p * f + 5.5507131e-2f;
-    p = p * f + 2.4022120e-1f;
-    p = p * f + 6.9314694e-1f;
-    p = p * f + 1.0f;
-    return p * (vfloat)((vint)t << 23);
-}
-
-#define LOG2E 1.44269504088896341
-#define EXP2_MIN -126.0f /* smallest argument of exp2_normal */
-
-/* Max (first max wins), min and NaN over the valid cells of one map of n cells (numpy's argmax: a
- * valid NaN wins, the first one). idx = 0 and max = -inf when every valid cell is -inf or none is
- * valid (as peak.argmax_2d gives). One pass over SCAN_WAYS independent sets of lanes; each lane
- * keeps its max, the first cell holding it (strict > : a later equal value never replaces it), its
- * min, and the sum of its cells. A NaN never wins a comparison, but it makes the sum NaN (so does
- * +inf meeting -inf, or an overflow to both: then an exact search decides). A masked-out cell
- * enters as -inf to the max, +inf to the min and 0 to the sum. */
-typedef struct { float max, min; int64_t idx; int nan; } map_stats;
-#define SCAN_WAYS 4 /* lane sets: enough to hide the latency of compare-and-select */
-
-typedef struct { vfloat hi, lo, sum; vint at; } scan_lanes;
-
-/* the lanes updated with the PAD cells c[0..PAD) (masked: mask bytes v), cell indices `at` */
-MB_INLINE void scan_vector(scan_lanes *s, const float *c, const uint8_t *v, int masked, vint at)
-{
-    vfloat x = load_floats(c), x_hi = x, x_lo = x, x_sum = x;
-    if (masked) {
-        vint ok = load_valid(v);
-        x_hi = select_f(ok, x, splat_f(-INFINITY));
-        x_lo = select_f(ok, x, splat_f(INFINITY));
-        x_sum = select_f(ok, x, splat_f(0.0f));
-    }
-    vint up = x_hi > s->hi;
-    s->hi = select_f(up, x_hi, s->hi);
-    s->at = select_i(up, at, s->at);
-    s->lo = select_f(x_lo < s->lo, x_lo, s->lo);
-    s->sum += x_sum;
-}
-
-MB_INLINE map_stats scan_map(const float *c, const uint8_t *v, int masked, int32_t n)
-{
-    scan_lanes w[SCAN_WAYS];
-    for (int k = 0; k < SCAN_WAYS; k++)
-        w[k] = (scan_lanes){ splat_f(-INFINITY), splat_f(INFINITY), splat_f(0.0f), splat_i(0) };
-    int32_t i = 0;
-    vint at = LANE_INDEX; /* cell indices of the lanes at i */
-    for (; i + SCAN_WAYS * PAD <= n; i += SCAN_WAYS * PAD, at += SCAN_WAYS * PAD)
-        for (int k = 0; k < SCAN_WAYS; k++)
-            scan_vector(&w[k], c + i + k * PAD, mask_at(v, i + k * PAD), masked, at + k * PAD);
-    for (; i + PAD <= n; i += PAD, at += PAD)
-        scan_vector(&w[0], c + i, mask_at(v, i), masked, at);
-    if (i < n && n >= PAD) /* the last n % PAD cells: the map's last PAD cells again (max, min, NaN and
-                              first index do not mind a cell seen twice) */
-        scan_vector(&w[1], c + n - PAD, mask_at(v, n - PAD), masked, at - (PAD - (n - i)));
-    for (int j = 0; i < n && n < PAD; i++, j++) { /* a map of fewer than PAD cells, one by one */
-        float x = c[i];
-        int ok = !masked || v[i];
-        if (ok && x > w[0].hi[j]) {
-            w[0].hi[j] = x;
-            w[0].at[j] = i;
-        }
-        w[0].lo[j] = ok && x < w[0].lo[j] ? x : w[0].lo[j];
-        w[0].sum[j] += ok ? x : 0.0f;
-    }
-    for (int k = 1; k < SCAN_WAYS; k++) { /* merged lane by lane: the larger max, or the first of a tie */
-        scan_lanes *a = &w[0], *b = &w[k];
-        vint b_first = b->at < a->at; /* (no masks combined with & or |: GCC 12 then goes lane by lane) */
-        vfloat hi1 = select_f(b_first, b->hi, a->hi), hi2 = select_f(b_first, a->hi, b->hi);
-        vint at1 = select_i(b_first, b->at, a->at), at2 = select_i(b_first, a->at, b->at);
-        vint second = hi2 > hi1;
-        a->hi = select_f(second, hi2, hi1);
-        a->at = select_i(second, at2, at1);
-        a->lo = select_f(b->lo < a->lo, b->lo, a->lo);
-        a->sum += b->sum;
-    }
-    map_stats s = { -INFINITY, INFINITY, 0, 0 };
-    int sum_nan = 0;
-    for (int j = 0; j < PAD; j++) {
-        s.max = w[0].hi[j] > s.max ? w[0].hi[j] : s.max;
-        s.min = w[0].lo[j] < s.min ? w[0].lo[j] : s.min;
-        sum_nan |= w[0].sum[j] != w[0].sum[j];
-    }
-    if (sum_nan) { /* rare: the first valid NaN, if there is one, wins */
-        for (i = 0; i < n && !((!masked || v[i]) && c[i] != c[i]); i++)
-            ;
-        if (i < n) {
-            s.nan = 1;
-            s.idx = i;
-            s.max = c[i];
-            return s;
-        }
-    }
-    if (s.max == -INFINITY) /* all valid cells -inf, or none valid */
-        return s;
-    int32_t first = n;
-    for (int j = 0; j < PAD; j++)
-        first = w[0].hi[j] == s.max && w[0].at[j] < first ? w[0].at[j] : first;
-    s.idx = first;
-    s.max = c[first]; /* the first max's own value (-0 or +0 where they tie) */
-    return s;
-}
+/* How window_moment_sums weighs a cell: E = 2^max(C scale + shift, floor) (0 outside valid), or
+ * E = 1 on every valid cell (NaN / empty maps, as moments.py does after zeroing them). */
+enum { E_EXP, E_EXP_MASKED, E_ONES, E_ONES_MASKED };
 
 /* every one of the n mask bytes (0 / 1) set */
 MB_INLINE int all_valid(const uint8_t *v, int64_t n)
@@ -251,99 +111,6 @@ MB_INLINE int subpixel_offset(const float *c, const uint8_t *v, int H, int W, in
     return 0;
 }
 
-/* Window factors along one axis (moments.py's window_basis): g = exp((d_near^2 - d^2) inv2s2),
- * d = (i - m) cell, rows (g, g d, g d^2) into out[0..2][0..n), 0 from n to padded(n). g is 0 where
- * its exponent (base 2) is below EXP2_MIN, as float32's exp is below the normal range. */
-MB_INLINE void window_axis(double m, int n, double cell, double inv2s2, float out[3][AXIS_LEN])
-{
-    double near = nearbyint(m); /* round half to even, as torch.round */
-    near = near < 0.0 ? 0.0 : (near > n - 1 ? n - 1 : near);
-    double dn = (near - m) * cell;
-    float base = (float)(dn * dn * inv2s2 * LOG2E), k = (float)(inv2s2 * LOG2E);
-    vfloat mf = splat_f((float)m), cf = splat_f((float)cell);
-    for (int i0 = 0; i0 < padded(n); i0 += PAD) {
-        vfloat d = (__builtin_convertvector(LANE_INDEX + i0, vfloat) - mf) * cf, y = base - d * d * k;
-        vint low = y < EXP2_MIN;
-        vfloat g = select_f(low, splat_f(0.0f), exp2_normal(select_f(low, splat_f(EXP2_MIN), y)));
-        vfloat gd = g * d, gdd = gd * d;
-        memcpy(out[0] + i0, &g, sizeof g);
-        memcpy(out[1] + i0, &gd, sizeof gd);
-        memcpy(out[2] + i0, &gdd, sizeof gdd);
-    }
-    for (int i = n; i < padded(n); i++)
-        out[0][i] = out[1][i] = out[2][i] = 0.0f;
-}
-
-/* How window_moment_sums weighs a cell: E = 2^max(C scale + shift, floor) (0 outside valid), or
- * E = 1 on every valid cell (NaN / empty maps, as moments.py does after zeroing them). */
-enum { E_EXP, E_EXP_MASKED, E_ONES, E_ONES_MASKED };
-
-/* col_a += g_a E for the PAD cells cr[0..PAD) of one block row (vr: their mask bytes) */
-MB_INLINE void add_block_row(const float *cr, const uint8_t *vr, int kind, float scale, float shift, float floor_,
-                             float g0, float g1, float g2, vfloat col[3])
-{
-    vfloat e;
-    if (kind == E_ONES || kind == E_ONES_MASKED) {
-        e = splat_f(1.0f);
-    } else {
-        vfloat l = load_floats(cr) * scale + shift;
-        e = exp2_normal(select_f(l < floor_, splat_f(floor_), l));
-    }
-    if (kind == E_EXP_MASKED || kind == E_ONES_MASKED)
-        e = select_f(load_valid(vr), e, splat_f(0.0f));
-    col[0] += g0 * e;
-    col[1] += g1 * e;
-    col[2] += g2 * e;
-}
-
-/* M[a][b] = sum_y gy[a][y] sum_x E[y][x] gx[b][x] for one map c (H, W) (E: see the enum above;
- * scale, shift and floor in log2 units: floor >= EXP2_MIN, and scale C + shift <= 0 on valid cells).
- * Blocks of PAD columns: col_a[x] = sum_y gy[a][y] E[y][x0 + x], the exp computed as the block's
- * rows are read, then acc_ab += col_a gx_b. A block's lanes past W read the next row's cells (or,
- * past the map's end, a copy padded with pad_value, E = 1), which meet gx = 0.
- * gx: zero from W up to padded(W). kind is a constant at every call: each kind compiles apart. */
-MB_INLINE void window_moment_sums(const float *c, const uint8_t *v, int H, int W, int kind, float scale, float shift,
-                                  float floor_, float pad_value, float gx[3][AXIS_LEN], float gy[3][AXIS_LEN],
-                                  double M[3][3])
-{
-    const int64_t n = (int64_t)H * W, tail_base = n - PAD;
-    float tail_c[2 * PAD];
-    uint8_t tail_v[2 * PAD];
-    for (int i = 0; i < 2 * PAD; i++) { /* cells [n - PAD, n), then padding */
-        int64_t cell = tail_base + i;
-        int inside = cell >= 0 && cell < n;
-        tail_c[i] = inside ? c[cell] : pad_value;
-        tail_v[i] = inside && v ? v[cell] : 0; /* read with the masked kinds only */
-    }
-    vfloat acc[3][3] = { { { 0 } } };
-    for (int x0 = 0; x0 < W; x0 += PAD) {
-        vfloat col[3] = { { 0 } };
-        /* rows y < y_in read PAD cells inside the map; the others read the padded tail copy */
-        int64_t y_in = n - PAD - x0 < 0 ? 0 : (n - PAD - x0) / W + 1;
-        y_in = y_in > H ? H : y_in;
-        for (int y = 0; y < y_in; y++) {
-            int64_t at = (int64_t)y * W + x0;
-            add_block_row(c + at, mask_at(v, at), kind, scale, shift, floor_, gy[0][y], gy[1][y], gy[2][y], col);
-        }
-        for (int y = (int)y_in; y < H; y++) {
-            int64_t at = (int64_t)y * W + x0 - tail_base;
-            add_block_row(tail_c + at, tail_v + at, kind, scale, shift, floor_, gy[0][y], gy[1][y], gy[2][y], col);
-        }
-        for (int b = 0; b < 3; b++) {
-            vfloat g = load_floats(gx[b] + x0);
-            for (int a = 0; a < 3; a++)
-                acc[a][b] += col[a] * g;
-        }
-    }
-    for (int a = 0; a < 3; a++)
-        for (int b = 0; b < 3; b++) {
-            double sum = 0.0;
-            for (int j = 0; j < PAD; j++)
-                sum += acc[a][b][j];
-            M[a][b] = sum;
-        }
-}
-
 /* spectral.py's clamp_eigenvalues of S = [[a, b], [b, c]]: out (xx, xy, yx, yy), eig (major, minor). */
 MB_INLINE void clamp_eigenvalues(double a, double b, double c, const double *p, float out[4], float eig[2])
 {
@@ -369,81 +136,42 @@ MB_INLINE void clamp_eigenvalues(double a, double b, double c, const double *p, 
     eig[1] = (float)f2;
 }
 
-/* The kernel on maps [0, n): see mb_covariance. */
+/* the kernel's arguments: see mb_covariance */
 #define MB_ARGS const float *C, const uint8_t *valid, int64_t n, int32_t H, int32_t W, int32_t mode, \
     const double *params, float *mu, float *peak, int32_t *peak_flags, float *Sigma, float *eig, float *raw, \
     float *mean_offset, int32_t *flags
 #define MB_PASS C, valid, n, H, W, mode, params, mu, peak, peak_flags, Sigma, eig, raw, mean_offset, flags
 
-MB_INLINE void covariance_body(MB_ARGS)
-{
-    const int64_t cells = (int64_t)H * W;
-    const float scale = (float)(params[P_INV_TAU] * LOG2E), flat_span = (float)params[P_FLAT_SPAN];
-    const float floor2 = fmaxf((float)(params[P_FLOOR] * LOG2E), EXP2_MIN);
-    float gx[3][AXIS_LEN], gy[3][AXIS_LEN];
-    for (int64_t k = 0; k < n; k++) {
-        const float *c = C + k * cells;
-        const uint8_t *v = valid ? valid + k * cells : NULL;
-        if (v && all_valid(v, cells))
-            v = NULL; /* most maps are not cut by the image border: the cheaper unmasked loops */
-        /* two inlined copies of the scan: the unmasked one compiles without the mask */
-        map_stats s = v ? scan_map(c, v, 1, (int32_t)cells) : scan_map(c, NULL, 0, (int32_t)cells);
-        if (mode & MB_LOCATE) {
-            double off[2];
-            int border = subpixel_offset(c, v, H, W, s.idx, off);
-            mu[2 * k] = (float)(s.idx % W) + (float)off[0];
-            mu[2 * k + 1] = (float)(s.idx / W) + (float)off[1];
-            peak[k] = s.max;
-            peak_flags[k] = border ? MB_BORDER_PEAK : 0;
-        }
-        if (!(mode & MB_MOMENTS))
-            continue;
-        int nan_row = s.nan || s.max == INFINITY, empty_row = !s.nan && s.max == -INFINITY;
-        int bad = nan_row || empty_row;
-        double M[3][3];
-        window_axis(mu[2 * k], W, params[P_CELL], params[P_INV2S2], gx);
-        window_axis(mu[2 * k + 1], H, params[P_CELL], params[P_INV2S2], gy);
-        float shift = -s.max * scale;
-        if (bad && v)
-            window_moment_sums(c, v, H, W, E_ONES_MASKED, 0.0f, 0.0f, 0.0f, 0.0f, gx, gy, M);
-        else if (bad)
-            window_moment_sums(c, NULL, H, W, E_ONES, 0.0f, 0.0f, 0.0f, 0.0f, gx, gy, M);
-        else if (v)
-            window_moment_sums(c, v, H, W, E_EXP_MASKED, scale, shift, floor2, s.max, gx, gy, M);
-        else
-            window_moment_sums(c, NULL, H, W, E_EXP, scale, shift, floor2, s.max, gx, gy, M);
-        double Z = M[0][0];
-        int underflow = !(Z > params[P_Z_MIN]) && !bad;
-        int flat = !bad && !underflow && (s.max - s.min) < flat_span;
-        int broken = bad || underflow;
-        double Zs = broken ? 1.0 : Z;
-        double xx = M[0][2] / Zs, xy = M[1][1] / Zs, yy = M[2][0] / Zs;
-        float *S = Sigma + 4 * k, *ev = eig + 2 * k, *R = raw + 4 * k;
-        R[0] = (float)xx;
-        R[1] = R[2] = (float)xy;
-        R[3] = (float)yy;
-        mean_offset[2 * k] = (float)(M[0][1] / Zs);
-        mean_offset[2 * k + 1] = (float)(M[1][0] / Zs);
-        if (broken || flat) { /* uninformative: eig_max * I */
-            float hi = (float)params[P_EIG_MAX];
-            S[0] = S[3] = hi;
-            S[1] = S[2] = 0.0f;
-            ev[0] = ev[1] = hi;
-        } else {
-            clamp_eigenvalues(R[0], R[1], R[3], params, S, ev);
-        }
-        flags[k] = (flat ? MB_FLAT : 0) | (nan_row ? MB_NAN : 0) | (empty_row ? MB_EMPTY : 0) |
-                   (underflow ? MB_UNDERFLOW : 0) | (ev[0] >= (float)params[P_EIG_MAX] ? MB_CLAMPED_MAX : 0);
-    }
-}
-
+/* ---- Kernel instances: this file's last part, once per instance ---- */
+#define MB_KERNEL_PASS
 #ifdef MB_DISPATCH
-__attribute__((target("arch=x86-64-v4,prefer-vector-width=512"))) static void covariance_avx512(MB_ARGS)
-{
-    covariance_body(MB_PASS);
-}
-__attribute__((target("arch=x86-64-v3"))) static void covariance_avx2(MB_ARGS) { covariance_body(MB_PASS); }
-static void covariance_sse2(MB_ARGS) { covariance_body(MB_PASS); }
+/* AVX-512: only the entry has the target (the helpers are inlined into it). Measured: 8 % faster
+ * than the whole pass under the pragma, where GCC 12 makes each select two instructions, not one. */
+#define VL 16
+#define MB_ISA avx512
+#define MB_ENTRY_TARGET __attribute__((target("arch=x86-64-v4,prefer-vector-width=512")))
+#include "_fastpeaks.c"
+#undef VL
+#undef MB_ISA
+#undef MB_ENTRY_TARGET
+/* AVX2: the whole pass under the pragma (with the entry's target only, GCC 12 compares lane by lane) */
+#pragma GCC push_options
+#pragma GCC target("arch=x86-64-v3")
+#define VL 8
+#define MB_ISA avx2
+#define MB_ENTRY_TARGET
+#include "_fastpeaks.c"
+#undef VL
+#undef MB_ISA
+#undef MB_ENTRY_TARGET
+#pragma GCC pop_options
+#define VL 4
+#define MB_ISA sse2
+#define MB_ENTRY_TARGET
+#include "_fastpeaks.c"
+#undef VL
+#undef MB_ISA
+#undef MB_ENTRY_TARGET
 
 typedef void (*covariance_fn)(MB_ARGS);
 static covariance_fn pick_instance(void)
@@ -452,10 +180,10 @@ static covariance_fn pick_instance(void)
     if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512dq") &&
         __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") &&
         __builtin_cpu_supports("bmi2"))
-        return covariance_avx512;
+        return covariance_body_avx512;
     if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") && __builtin_cpu_supports("bmi2"))
-        return covariance_avx2;
-    return covariance_sse2;
+        return covariance_body_avx2;
+    return covariance_body_sse2;
 }
 
 static covariance_fn instance;
@@ -464,10 +192,17 @@ __attribute__((constructor)) static void choose_instance(void) { instance = pick
 /* which instance runs here: 3 AVX-512, 2 AVX2, 1 SSE2 (for the benchmark's header) */
 int mb_instance(void)
 {
-    return instance == covariance_avx512 ? 3 : (instance == covariance_avx2 ? 2 : 1);
+    return instance == covariance_body_avx512 ? 3 : (instance == covariance_body_avx2 ? 2 : 1);
 }
 #else
-static void instance(MB_ARGS) { covariance_body(MB_PASS); }
+#define VL 4
+#define MB_ISA portable
+#define MB_ENTRY_TARGET
+#include "_fastpeaks.c"
+#undef VL
+#undef MB_ISA
+#undef MB_ENTRY_TARGET
+#define instance covariance_body_portable
 int mb_instance(void) { return 0; }
 #endif
 
@@ -658,3 +393,339 @@ int mb_covariance(MB_ARGS, int32_t threads)
     pthread_mutex_unlock(&pool.busy);
     return 0;
 }
+
+#else /* ======== MB_KERNEL_PASS: one instance of the kernel, vectors of VL floats ======== */
+
+/* every name of this part gets the instance's suffix (MB_ISA), so that the part can be compiled
+ * once per instance in one file (the same definitions each time: a macro may be redefined so) */
+#define MB_CAT2(a, b) a##_##b
+#define MB_CAT(a, b) MB_CAT2(a, b)
+#define vfloat MB_CAT(vfloat, MB_ISA)
+#define vint MB_CAT(vint, MB_ISA)
+#define vbyte MB_CAT(vbyte, MB_ISA)
+#define vshort MB_CAT(vshort, MB_ISA)
+#define load_floats MB_CAT(load_floats, MB_ISA)
+#define load_valid MB_CAT(load_valid, MB_ISA)
+#define mask_at MB_CAT(mask_at, MB_ISA)
+#define select_f MB_CAT(select_f, MB_ISA)
+#define select_i MB_CAT(select_i, MB_ISA)
+#define splat_f MB_CAT(splat_f, MB_ISA)
+#define splat_i MB_CAT(splat_i, MB_ISA)
+#define exp2_normal MB_CAT(exp2_normal, MB_ISA)
+#define scan_lanes MB_CAT(scan_lanes, MB_ISA)
+#define scan_vector MB_CAT(scan_vector, MB_ISA)
+#define scan_map MB_CAT(scan_map, MB_ISA)
+#define padded MB_CAT(padded, MB_ISA)
+#define window_axis MB_CAT(window_axis, MB_ISA)
+#define add_block_row MB_CAT(add_block_row, MB_ISA)
+#define window_moment_sums MB_CAT(window_moment_sums, MB_ISA)
+#define covariance_body MB_CAT(covariance_body, MB_ISA)
+
+/* n rounded up to whole vectors (the window factors are zero-padded to it) */
+MB_INLINE int padded(int n) { return (n + VL - 1) / VL * VL; }
+
+/* Vectors of VL lanes (GCC / clang vector extensions), one register of the instance. The hot loops
+ * are written with them rather than left to the auto-vectoriser, which vectorised the selects of the
+ * scan in some inlined copies and not in others. Comparisons give -1 / 0 lanes (vint); two of them
+ * combined with & or | make GCC 12 work lane by lane, so every select takes one comparison. */
+typedef float vfloat __attribute__((vector_size(4 * VL)));
+typedef int32_t vint __attribute__((vector_size(4 * VL)));
+typedef uint8_t vbyte __attribute__((vector_size(VL)));
+typedef uint16_t vshort __attribute__((vector_size(2 * VL)));
+
+MB_INLINE vfloat load_floats(const float *p)
+{
+    vfloat x;
+    memcpy(&x, p, sizeof x);
+    return x;
+}
+
+/* -1 on the lanes whose mask byte is set, 0 elsewhere (widened in two steps: GCC 12 scalarises a
+ * direct 8 -> 32 bit conversion) */
+MB_INLINE vint load_valid(const uint8_t *p)
+{
+    vbyte b;
+    memcpy(&b, p, sizeof b);
+    return __builtin_convertvector(__builtin_convertvector(b, vshort), vint) != 0;
+}
+
+/* v + i, or NULL for no mask */
+MB_INLINE const uint8_t *mask_at(const uint8_t *v, int64_t i) { return v ? v + i : NULL; }
+
+MB_INLINE vfloat select_f(vint m, vfloat a, vfloat b) { return (vfloat)((m & (vint)a) | (~m & (vint)b)); }
+MB_INLINE vint select_i(vint m, vint a, vint b) { return (m & a) | (~m & b); }
+MB_INLINE vfloat splat_f(float x) { return (vfloat){ 0 } + x; }
+MB_INLINE vint splat_i(int32_t x) { return (vint){ 0 } + x; }
+/* 0, 1, ..., VL - 1 (a literal: GCC builds a vector filled in a loop one lane at a time) */
+#undef LANE_INDEX /* (the previous instance's) */
+#if VL == 16
+#define LANE_INDEX ((vint){ 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15 })
+#elif VL == 8
+#define LANE_INDEX ((vint){ 0, 1, 2, 3, 4, 5, 6, 7 })
+#else
+#define LANE_INDEX ((vint){ 0, 1, 2, 3 })
+#endif
+
+/* 2^y in float32 for y in [-126, 128) (a normal result; callers clamp y into that range): y = n + f,
+ * n = round(y), |f| <= 1/2, a degree-5 polynomial for 2^f (fitted for relative error on
+ * [-1/2, 1/2]: 2.1e-7 with float32 FMA evaluation) times 2^n made in the exponent bits. n comes
+ * from the 1.5 * 2^23 + 127 shifter: y + shifter holds n + 127 in its low mantissa bits, which
+ * shifted by 23 are the biased exponent of 2^n. */
+MB_INLINE vfloat exp2_normal(vfloat y)
+{
+    const float shifter = 12583039.0f; /* 1.5 * 2^23 + 127 */
+    vfloat t = y + shifter;
+    vfloat f = y - (t - shifter);
+    vfloat p = f * 1.3276471e-3f + 9.6755419e-3f;
+    p = p * f + 5.5507131e-2f;
+    p = p * f + 2.4022120e-1f;
+    p = p * f + 6.9314694e-1f;
+    p = p * f + 1.0f;
+    return p * (vfloat)((vint)t << 23);
+}
+
+/* Max (first max wins), min and NaN over the valid cells of one map of n cells (numpy's argmax: a
+ * valid NaN wins, the first one). idx = 0 and max = -inf when every valid cell is -inf or none is
+ * valid (as peak.argmax_2d gives). One pass over SCAN_WAYS independent sets of lanes; each lane
+ * keeps its max, the first cell holding it (strict > : a later equal value never replaces it), its
+ * min, and the sum of its cells. A NaN never wins a comparison, but it makes the sum NaN (so does
+ * +inf meeting -inf, or an overflow to both: then an exact search decides). A masked-out cell
+ * enters as -inf to the max, +inf to the min and 0 to the sum. */
+#define SCAN_WAYS 4 /* lane sets: enough to hide the latency of compare-and-select */
+
+typedef struct { vfloat hi, lo, sum; vint at; } scan_lanes;
+
+/* the lanes updated with the VL cells c[0..VL) (masked: mask bytes v), cell indices `at` */
+MB_INLINE void scan_vector(scan_lanes *s, const float *c, const uint8_t *v, int masked, vint at)
+{
+    vfloat x = load_floats(c), x_hi = x, x_lo = x, x_sum = x;
+    if (masked) {
+        vint ok = load_valid(v);
+        x_hi = select_f(ok, x, splat_f(-INFINITY));
+        x_lo = select_f(ok, x, splat_f(INFINITY));
+        x_sum = select_f(ok, x, splat_f(0.0f));
+    }
+    vint up = x_hi > s->hi;
+    s->hi = select_f(up, x_hi, s->hi);
+    s->at = select_i(up, at, s->at);
+    s->lo = select_f(x_lo < s->lo, x_lo, s->lo);
+    s->sum += x_sum;
+}
+
+MB_INLINE map_stats scan_map(const float *c, const uint8_t *v, int masked, int32_t n)
+{
+    scan_lanes w[SCAN_WAYS];
+    for (int k = 0; k < SCAN_WAYS; k++)
+        w[k] = (scan_lanes){ splat_f(-INFINITY), splat_f(INFINITY), splat_f(0.0f), splat_i(0) };
+    int32_t i = 0;
+    vint at = LANE_INDEX; /* cell indices of the lanes at i */
+    for (; i + SCAN_WAYS * VL <= n; i += SCAN_WAYS * VL, at += SCAN_WAYS * VL)
+        for (int k = 0; k < SCAN_WAYS; k++)
+            scan_vector(&w[k], c + i + k * VL, mask_at(v, i + k * VL), masked, at + k * VL);
+    for (; i + VL <= n; i += VL, at += VL)
+        scan_vector(&w[0], c + i, mask_at(v, i), masked, at);
+    if (i < n && n >= VL) /* the last n % VL cells: the map's last VL cells again (max, min, NaN and
+                              first index do not mind a cell seen twice) */
+        scan_vector(&w[1], c + n - VL, mask_at(v, n - VL), masked, at - (VL - (n - i)));
+    for (int j = 0; i < n && n < VL; i++, j++) { /* a map of fewer than VL cells, one by one */
+        float x = c[i];
+        int ok = !masked || v[i];
+        if (ok && x > w[0].hi[j]) {
+            w[0].hi[j] = x;
+            w[0].at[j] = i;
+        }
+        w[0].lo[j] = ok && x < w[0].lo[j] ? x : w[0].lo[j];
+        w[0].sum[j] += ok ? x : 0.0f;
+    }
+    for (int k = 1; k < SCAN_WAYS; k++) { /* merged lane by lane: the larger max, or the first of a tie */
+        scan_lanes *a = &w[0], *b = &w[k];
+        vint b_first = b->at < a->at; /* (no masks combined with & or |: GCC 12 then goes lane by lane) */
+        vfloat hi1 = select_f(b_first, b->hi, a->hi), hi2 = select_f(b_first, a->hi, b->hi);
+        vint at1 = select_i(b_first, b->at, a->at), at2 = select_i(b_first, a->at, b->at);
+        vint second = hi2 > hi1;
+        a->hi = select_f(second, hi2, hi1);
+        a->at = select_i(second, at2, at1);
+        a->lo = select_f(b->lo < a->lo, b->lo, a->lo);
+        a->sum += b->sum;
+    }
+    map_stats s = { -INFINITY, INFINITY, 0, 0 };
+    int sum_nan = 0;
+    for (int j = 0; j < VL; j++) {
+        s.max = w[0].hi[j] > s.max ? w[0].hi[j] : s.max;
+        s.min = w[0].lo[j] < s.min ? w[0].lo[j] : s.min;
+        sum_nan |= w[0].sum[j] != w[0].sum[j];
+    }
+    if (sum_nan) { /* rare: the first valid NaN, if there is one, wins */
+        for (i = 0; i < n && !((!masked || v[i]) && c[i] != c[i]); i++)
+            ;
+        if (i < n) {
+            s.nan = 1;
+            s.idx = i;
+            s.max = c[i];
+            return s;
+        }
+    }
+    if (s.max == -INFINITY) /* all valid cells -inf, or none valid */
+        return s;
+    int32_t first = n;
+    for (int j = 0; j < VL; j++)
+        first = w[0].hi[j] == s.max && w[0].at[j] < first ? w[0].at[j] : first;
+    s.idx = first;
+    s.max = c[first]; /* the first max's own value (-0 or +0 where they tie) */
+    return s;
+}
+
+/* Window factors along one axis (moments.py's window_basis): g = exp((d_near^2 - d^2) inv2s2),
+ * d = (i - m) cell, rows (g, g d, g d^2) into out[0..2][0..n), 0 from n to padded(n). g is 0 where
+ * its exponent (base 2) is below EXP2_MIN, as float32's exp is below the normal range. */
+MB_INLINE void window_axis(double m, int n, double cell, double inv2s2, float out[3][AXIS_LEN])
+{
+    double near = nearbyint(m); /* round half to even, as torch.round */
+    near = near < 0.0 ? 0.0 : (near > n - 1 ? n - 1 : near);
+    double dn = (near - m) * cell;
+    float base = (float)(dn * dn * inv2s2 * LOG2E), k = (float)(inv2s2 * LOG2E);
+    vfloat mf = splat_f((float)m), cf = splat_f((float)cell);
+    for (int i0 = 0; i0 < padded(n); i0 += VL) {
+        vfloat d = (__builtin_convertvector(LANE_INDEX + i0, vfloat) - mf) * cf, y = base - d * d * k;
+        vint low = y < EXP2_MIN;
+        vfloat g = select_f(low, splat_f(0.0f), exp2_normal(select_f(low, splat_f(EXP2_MIN), y)));
+        vfloat gd = g * d, gdd = gd * d;
+        memcpy(out[0] + i0, &g, sizeof g);
+        memcpy(out[1] + i0, &gd, sizeof gd);
+        memcpy(out[2] + i0, &gdd, sizeof gdd);
+    }
+    for (int i = n; i < padded(n); i++)
+        out[0][i] = out[1][i] = out[2][i] = 0.0f;
+}
+
+/* col_a += g_a E for the VL cells cr[0..VL) of one block row (vr: their mask bytes) */
+MB_INLINE void add_block_row(const float *cr, const uint8_t *vr, int kind, float scale, float shift, float floor_,
+                             float g0, float g1, float g2, vfloat col[3])
+{
+    vfloat e;
+    if (kind == E_ONES || kind == E_ONES_MASKED) {
+        e = splat_f(1.0f);
+    } else {
+        vfloat l = load_floats(cr) * scale + shift;
+        e = exp2_normal(select_f(l < floor_, splat_f(floor_), l));
+    }
+    if (kind == E_EXP_MASKED || kind == E_ONES_MASKED)
+        e = select_f(load_valid(vr), e, splat_f(0.0f));
+    col[0] += g0 * e;
+    col[1] += g1 * e;
+    col[2] += g2 * e;
+}
+
+/* M[a][b] = sum_y gy[a][y] sum_x E[y][x] gx[b][x] for one map c (H, W) (E: see the enum above;
+ * scale, shift and floor in log2 units: floor >= EXP2_MIN, and scale C + shift <= 0 on valid cells).
+ * Blocks of VL columns: col_a[x] = sum_y gy[a][y] E[y][x0 + x], the exp computed as the block's
+ * rows are read, then acc_ab += col_a gx_b. A block's lanes past W read the next row's cells (or,
+ * past the map's end, a copy padded with pad_value, E = 1), which meet gx = 0.
+ * gx: zero from W up to padded(W). kind is a constant at every call: each kind compiles apart. */
+MB_INLINE void window_moment_sums(const float *c, const uint8_t *v, int H, int W, int kind, float scale, float shift,
+                                  float floor_, float pad_value, float gx[3][AXIS_LEN], float gy[3][AXIS_LEN],
+                                  double M[3][3])
+{
+    const int64_t n = (int64_t)H * W, tail_base = n - VL;
+    float tail_c[2 * VL];
+    uint8_t tail_v[2 * VL];
+    for (int i = 0; i < 2 * VL; i++) { /* cells [n - VL, n), then padding */
+        int64_t cell = tail_base + i;
+        int inside = cell >= 0 && cell < n;
+        tail_c[i] = inside ? c[cell] : pad_value;
+        tail_v[i] = inside && v ? v[cell] : 0; /* read with the masked kinds only */
+    }
+    vfloat acc[3][3] = { { { 0 } } };
+    for (int x0 = 0; x0 < W; x0 += VL) {
+        vfloat col[3] = { { 0 } };
+        /* rows y < y_in read VL cells inside the map; the others read the padded tail copy */
+        int64_t y_in = n - VL - x0 < 0 ? 0 : (n - VL - x0) / W + 1;
+        y_in = y_in > H ? H : y_in;
+        for (int y = 0; y < y_in; y++) {
+            int64_t at = (int64_t)y * W + x0;
+            add_block_row(c + at, mask_at(v, at), kind, scale, shift, floor_, gy[0][y], gy[1][y], gy[2][y], col);
+        }
+        for (int y = (int)y_in; y < H; y++) {
+            int64_t at = (int64_t)y * W + x0 - tail_base;
+            add_block_row(tail_c + at, tail_v + at, kind, scale, shift, floor_, gy[0][y], gy[1][y], gy[2][y], col);
+        }
+        for (int b = 0; b < 3; b++) {
+            vfloat g = load_floats(gx[b] + x0);
+            for (int a = 0; a < 3; a++)
+                acc[a][b] += col[a] * g;
+        }
+    }
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 3; b++) {
+            double sum = 0.0;
+            for (int j = 0; j < VL; j++)
+                sum += acc[a][b][j];
+            M[a][b] = sum;
+        }
+}
+
+/* The kernel on maps [0, n): see mb_covariance (the entry of this instance) */
+MB_ENTRY_TARGET static void covariance_body(MB_ARGS)
+{
+    const int64_t cells = (int64_t)H * W;
+    const float scale = (float)(params[P_INV_TAU] * LOG2E), flat_span = (float)params[P_FLAT_SPAN];
+    const float floor2 = fmaxf((float)(params[P_FLOOR] * LOG2E), EXP2_MIN);
+    float gx[3][AXIS_LEN], gy[3][AXIS_LEN];
+    for (int64_t k = 0; k < n; k++) {
+        const float *c = C + k * cells;
+        const uint8_t *v = valid ? valid + k * cells : NULL;
+        if (v && all_valid(v, cells))
+            v = NULL; /* most maps are not cut by the image border: the cheaper unmasked loops */
+        /* two inlined copies of the scan: the unmasked one compiles without the mask */
+        map_stats s = v ? scan_map(c, v, 1, (int32_t)cells) : scan_map(c, NULL, 0, (int32_t)cells);
+        if (mode & MB_LOCATE) {
+            double off[2];
+            int border = subpixel_offset(c, v, H, W, s.idx, off);
+            mu[2 * k] = (float)(s.idx % W) + (float)off[0];
+            mu[2 * k + 1] = (float)(s.idx / W) + (float)off[1];
+            peak[k] = s.max;
+            peak_flags[k] = border ? MB_BORDER_PEAK : 0;
+        }
+        if (!(mode & MB_MOMENTS))
+            continue;
+        int nan_row = s.nan || s.max == INFINITY, empty_row = !s.nan && s.max == -INFINITY;
+        int bad = nan_row || empty_row;
+        double M[3][3];
+        window_axis(mu[2 * k], W, params[P_CELL], params[P_INV2S2], gx);
+        window_axis(mu[2 * k + 1], H, params[P_CELL], params[P_INV2S2], gy);
+        float shift = -s.max * scale;
+        if (bad && v)
+            window_moment_sums(c, v, H, W, E_ONES_MASKED, 0.0f, 0.0f, 0.0f, 0.0f, gx, gy, M);
+        else if (bad)
+            window_moment_sums(c, NULL, H, W, E_ONES, 0.0f, 0.0f, 0.0f, 0.0f, gx, gy, M);
+        else if (v)
+            window_moment_sums(c, v, H, W, E_EXP_MASKED, scale, shift, floor2, s.max, gx, gy, M);
+        else
+            window_moment_sums(c, NULL, H, W, E_EXP, scale, shift, floor2, s.max, gx, gy, M);
+        double Z = M[0][0];
+        int underflow = !(Z > params[P_Z_MIN]) && !bad;
+        int flat = !bad && !underflow && (s.max - s.min) < flat_span;
+        int broken = bad || underflow;
+        double Zs = broken ? 1.0 : Z;
+        double xx = M[0][2] / Zs, xy = M[1][1] / Zs, yy = M[2][0] / Zs;
+        float *S = Sigma + 4 * k, *ev = eig + 2 * k, *R = raw + 4 * k;
+        R[0] = (float)xx;
+        R[1] = R[2] = (float)xy;
+        R[3] = (float)yy;
+        mean_offset[2 * k] = (float)(M[0][1] / Zs);
+        mean_offset[2 * k + 1] = (float)(M[1][0] / Zs);
+        if (broken || flat) { /* uninformative: eig_max * I */
+            float hi = (float)params[P_EIG_MAX];
+            S[0] = S[3] = hi;
+            S[1] = S[2] = 0.0f;
+            ev[0] = ev[1] = hi;
+        } else {
+            clamp_eigenvalues(R[0], R[1], R[3], params, S, ev);
+        }
+        flags[k] = (flat ? MB_FLAT : 0) | (nan_row ? MB_NAN : 0) | (empty_row ? MB_EMPTY : 0) |
+                   (underflow ? MB_UNDERFLOW : 0) | (ev[0] >= (float)params[P_EIG_MAX] ? MB_CLAMPED_MAX : 0);
+    }
+}
+
+
+#endif /* MB_KERNEL_PASS */
