@@ -18,18 +18,20 @@
 #define _POSIX_C_SOURCE 200809L
 #include <math.h>
 #include <pthread.h>
+#include <sched.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
 
 /* x86-64 with GCC >= 11: the kernel is compiled three times (AVX-512 with 512-bit vectors, AVX2 +
- * FMA, baseline SSE2), each with vectors of its registers' width, and one is picked when the library
- * loads (__builtin_cpu_supports). The instances are this file's last part, included by itself once
- * per instance under `#pragma GCC target` (see "Kernel instances"). GCC's target_clones gave neither
- * FMA nor 512-bit vectors in its clones; one vector type 16 floats wide for all instances made GCC 12
- * compare lane by lane in the narrower ones. Other compilers and CPUs get one portable build of
- * 4-float vectors (mb_instance() = 0). */
+ * FMA, baseline SSE2), each with vectors of its registers' width (16, 8, 4 floats), and one is
+ * picked when the library loads (__builtin_cpu_supports). The instances are this file's last part,
+ * which the file includes once per instance (see "Kernel instances"); each instance's entry has the
+ * target attribute, and its helpers are inlined into it. GCC's target_clones gave neither FMA nor
+ * 512-bit vectors in its clones; one 16-float vector type for all instances made GCC 12 compare lane
+ * by lane in the AVX2 one (8 us per map instead of 1.2). Other compilers and CPUs get one portable
+ * build of 4-float vectors (mb_instance() = 0). */
 #if defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 11 && defined(__x86_64__) && !defined(MB_NO_DISPATCH)
 #define MB_DISPATCH 1
 #endif
@@ -145,8 +147,6 @@ MB_INLINE void clamp_eigenvalues(double a, double b, double c, const double *p, 
 /* ---- Kernel instances: this file's last part, once per instance ---- */
 #define MB_KERNEL_PASS
 #ifdef MB_DISPATCH
-/* AVX-512: only the entry has the target (the helpers are inlined into it). Measured: 8 % faster
- * than the whole pass under the pragma, where GCC 12 makes each select two instructions, not one. */
 #define VL 16
 #define MB_ISA avx512
 #define MB_ENTRY_TARGET __attribute__((target("arch=x86-64-v4,prefer-vector-width=512")))
@@ -154,17 +154,13 @@ MB_INLINE void clamp_eigenvalues(double a, double b, double c, const double *p, 
 #undef VL
 #undef MB_ISA
 #undef MB_ENTRY_TARGET
-/* AVX2: the whole pass under the pragma (with the entry's target only, GCC 12 compares lane by lane) */
-#pragma GCC push_options
-#pragma GCC target("arch=x86-64-v3")
 #define VL 8
 #define MB_ISA avx2
-#define MB_ENTRY_TARGET
+#define MB_ENTRY_TARGET __attribute__((target("arch=x86-64-v3")))
 #include "_fastpeaks.c"
 #undef VL
 #undef MB_ISA
 #undef MB_ENTRY_TARGET
-#pragma GCC pop_options
 #define VL 4
 #define MB_ISA sse2
 #define MB_ENTRY_TARGET
@@ -388,8 +384,11 @@ int mb_covariance(MB_ARGS, int32_t threads)
     pthread_mutex_lock(&pool.lock);
     pool.open = 0; /* helpers that wake from here on stay out */
     pthread_mutex_unlock(&pool.lock);
-    while (__atomic_load_n(&pool.running, __ATOMIC_ACQUIRE)) /* the last chunks still running */
-        cpu_relax();
+    for (unsigned polls = 1; __atomic_load_n(&pool.running, __ATOMIC_ACQUIRE); polls++) /* the last chunks */
+        if (polls % 1024)
+            cpu_relax();
+        else
+            sched_yield(); /* a helper that lost its core (more runnable threads than cores) gets it back */
     pthread_mutex_unlock(&pool.busy);
     return 0;
 }
