@@ -18,7 +18,6 @@
 #define _POSIX_C_SOURCE 200809L
 #include <math.h>
 #include <pthread.h>
-#include <sched.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -213,6 +212,7 @@ int mb_instance(void) { return 0; }
 #define MB_CHUNK 32        /* maps per chunk (about 25 us of work for 41x41 maps) */
 #define MB_MAX_HELPERS 63
 #define MB_SPIN_NS 100000  /* a helper's wait for the next job before it sleeps */
+#define MB_WAIT_SPIN_NS 20000 /* the caller's wait for the helpers' last chunks before it sleeps */
 
 typedef struct {
     const float *C;
@@ -228,14 +228,16 @@ typedef struct {
 
 static struct {
     pthread_mutex_t lock, busy; /* lock: the fields below; busy: held by the caller of a shared job */
-    pthread_cond_t wake;
+    pthread_cond_t wake, done;  /* wake: a new job for the helpers; done: the last helper left the job */
     int helpers, sleeping;      /* helpers started, and asleep on wake */
     uint64_t generation;        /* bumped for each job (read while spinning: atomic) */
     int open, wanted, joined;   /* the job takes helpers; how many it wants; how many joined */
-    int running;                /* helpers inside the job (atomic) */
+    int running;                /* helpers inside the job (atomic; changed under lock) */
+    int caller_waits;           /* the caller sleeps on done */
     int64_t next;               /* first map of the next chunk (atomic) */
     job_args job;
-} pool = { .lock = PTHREAD_MUTEX_INITIALIZER, .busy = PTHREAD_MUTEX_INITIALIZER, .wake = PTHREAD_COND_INITIALIZER };
+} pool = { .lock = PTHREAD_MUTEX_INITIALIZER, .busy = PTHREAD_MUTEX_INITIALIZER, .wake = PTHREAD_COND_INITIALIZER,
+            .done = PTHREAD_COND_INITIALIZER };
 
 MB_INLINE void cpu_relax(void)
 {
@@ -298,7 +300,10 @@ static void *helper_main(void *arg)
         pthread_mutex_unlock(&pool.lock);
         if (join) {
             run_chunks(&job);
-            __atomic_sub_fetch(&pool.running, 1, __ATOMIC_RELEASE);
+            pthread_mutex_lock(&pool.lock);
+            if (__atomic_sub_fetch(&pool.running, 1, __ATOMIC_RELEASE) == 0 && pool.caller_waits)
+                pthread_cond_signal(&pool.done);
+            pthread_mutex_unlock(&pool.lock);
         }
     }
     return NULL;
@@ -333,8 +338,9 @@ static void after_fork_child(void)
 {
     pthread_mutex_unlock(&pool.lock);
     pthread_mutex_unlock(&pool.busy);
-    pthread_cond_init(&pool.wake, NULL); /* no thread waits on it here */
-    pool.helpers = pool.sleeping = pool.running = pool.open = 0;
+    pthread_cond_init(&pool.wake, NULL); /* no thread waits on them here */
+    pthread_cond_init(&pool.done, NULL);
+    pool.helpers = pool.sleeping = pool.running = pool.open = pool.caller_waits = 0;
 }
 __attribute__((constructor)) static void setup_pool(void)
 {
@@ -384,11 +390,21 @@ int mb_covariance(MB_ARGS, int32_t threads)
     pthread_mutex_lock(&pool.lock);
     pool.open = 0; /* helpers that wake from here on stay out */
     pthread_mutex_unlock(&pool.lock);
-    for (unsigned polls = 1; __atomic_load_n(&pool.running, __ATOMIC_ACQUIRE); polls++) /* the last chunks */
-        if (polls % 1024)
-            cpu_relax();
-        else
-            sched_yield(); /* a helper that lost its core (more runnable threads than cores) gets it back */
+    /* the helpers' last chunks: spin a little, then sleep, so that this core goes idle and the
+     * scheduler can move a helper that lost its core (more runnable threads than cores) onto it */
+    double until = now_ns() + MB_WAIT_SPIN_NS;
+    for (unsigned polls = 1; __atomic_load_n(&pool.running, __ATOMIC_ACQUIRE); polls++) {
+        if (polls % 64 == 0 && now_ns() > until) {
+            pthread_mutex_lock(&pool.lock);
+            pool.caller_waits = 1;
+            while (__atomic_load_n(&pool.running, __ATOMIC_ACQUIRE))
+                pthread_cond_wait(&pool.done, &pool.lock);
+            pool.caller_waits = 0;
+            pthread_mutex_unlock(&pool.lock);
+            break;
+        }
+        cpu_relax();
+    }
     pthread_mutex_unlock(&pool.busy);
     return 0;
 }
