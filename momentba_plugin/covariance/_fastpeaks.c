@@ -742,5 +742,4 @@ MB_ENTRY_TARGET static void covariance_body(MB_ARGS)
     }
 }
 
-
 #endif /* MB_KERNEL_PASS */

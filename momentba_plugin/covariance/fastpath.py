@@ -37,7 +37,7 @@ _LIB_NAME = "_fastpeaks"
 #: MB_ABI of the _fastpeaks.c this module was written for
 _ABI = 2
 #: mb_instance() of the SSE2 instance, and of a build without instances (compilers other than GCC
-#: >= 11): on x86-64 both are baseline SSE2 code, 5.5 us per 41x41 map (slower than torch's ~3)
+#: >= 11): on x86-64 both are baseline SSE2 code, 2.7 us per 41x41 map (no faster than torch's ~3)
 _SSE2_ONLY, _PORTABLE = 1, 0
 _lock = threading.Lock()
 _state: dict = {}  # "lib": ctypes function or None, "max_side": int, "helpers": ctypes function
