@@ -1,7 +1,8 @@
-"""`mapping.pipelined_ba`: the local BA of keyframe k solved in a worker while frame k+1 is tracked,
-applied at a fixed point of frame k+1. Ground truth from the oracle world (vo/simulation.py): exact
-projections plus noise of a known covariance, so the pipelined host is measured against the truth
-and against the synchronous host on the same world."""
+"""`mapping.pipelined_ba`: the local BA of keyframe k solved in a worker while frame k+1 runs its
+tracker step, applied at a fixed point of frame k+1 (before its pose-only step). Ground truth from
+the oracle world (vo/simulation.py): exact projections plus noise of a known covariance. The oracle
+ignores the search centres, the only input the pipeline computes from the pre-BA map, so there the
+pipelined host must give exactly the synchronous host's trajectory."""
 import json
 import os
 import signal
@@ -50,13 +51,15 @@ def r_rel(seq, vo):
 
 
 # ------------------------------------------------------------------------------ end to end
-def test_pipelined_run_tracks_every_frame_about_as_well_as_the_synchronous_one():
+def test_pipelined_run_tracks_every_frame_as_the_synchronous_one():
     seq, sync, _ = run_vo(GeometricWorld(80, seed=0), CFG)
     seq, vo, rows = run_vo(GeometricWorld(80, seed=0), pipelined())
     assert [r[0] for r in rows] == list(range(80))  # every frame once, in frame order
     assert vo.counters["ba_jobs"] == vo.counters["keyframes"] >= 5
     # the camera turns ~0.18 deg/frame; the oracle's noise allows ~0.05 deg (test_vo_run.py)
-    assert r_rel(seq, vo) < min(2 * r_rel(seq, sync), 0.1)
+    assert r_rel(seq, vo) < 0.1
+    np.testing.assert_array_equal(vo.trajectory[1], sync.trajectory[1])
+    assert vo.counters["ba_outliers"] == sync.counters["ba_outliers"]
     report = vo.worker_report()
     assert report["kind"] == "process" and report["jobs"] == vo.counters["ba_jobs"]
     assert 0 < report["start_s"] < 30 and 0 < report["transfer_s"] < 5
@@ -98,14 +101,20 @@ def test_finish_applies_the_pending_bundle_adjustment():
     assert vo._worker._proc.poll() is not None  # the worker has exited
 
 
-def test_a_tracking_loss_discards_the_pending_result_and_the_run_goes_on():
-    world = GeometricWorld(110, seed=0)
-    world.blank = {60, 61, 62}
-    seq, vo, rows = run_vo(world, pipelined())
+def test_a_loss_right_after_a_pipelined_keyframe_gives_the_synchronous_trajectory():
+    def blanked():
+        world = GeometricWorld(110, seed=0)
+        world.blank = {60, 61, 62}
+        return world
+
+    _, sync, _ = run_vo(blanked(), CFG)
+    seq, vo, rows = run_vo(blanked(), pipelined())
     idx = [r[0] for r in rows]
     assert idx == sorted(idx) and set(range(110)) - set(idx) == {60, 61, 62}
     assert vo.counters["losses"] == 1 and len(vo.maps) == 2
     assert vo.counters["ba_jobs"] == vo.counters["keyframes"]
+    assert 59 in [k[1] for k in vo.pop_keyframes()]  # its BA was pending when frame 60 was lost
+    np.testing.assert_array_equal(vo.trajectory[1], sync.trajectory[1])
 
 
 # ------------------------------------------------------------------------------ apply by id

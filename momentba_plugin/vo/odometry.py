@@ -15,13 +15,13 @@ their poses afterwards (pose-only against the new map), so they are not lost.
 Local BA: synchronous by default (inside the keyframe step). With ``mapping.pipelined_ba`` the
 keyframe step inserts the keyframe, triangulates, copies the BA window out (`prepare_local_ba`) and
 hands it to a worker (vo/mapping_worker.py), rebases the tracks and returns; the next processed
-frame is tracked and pose-optimised against the pre-BA map, then waits for the result and applies it
-(`_apply_pending`: by keyframe / point id, then the culling and the memory bound that follow a BA),
-moves its own pose with the keyframe's correction (T_cw_new = T_cw_old T_kf_old^-1 T_kf_new, the
-relative pose kept) and only then takes its keyframe decision. The wait sits at that fixed point of
-every frame, so the output is the same whatever the worker's timing. The keyframe frame's pose is
-written after its BA, i.e. together with the next frame's; `finish()` applies a pending result; a
-tracking loss discards it (the keyframe frame keeps its pose-only estimate).
+frame runs its tracker step (search centres predicted from the pre-BA map: the part that overlaps
+with the BA), then waits for the result and applies it (`_apply_pending`: by keyframe / point id,
+then the culling and the memory bound that follow a BA), predicts its pose again from the refined
+keyframe and only then runs pose-only, the loss test and the keyframe decision against the refined
+map, as without the pipeline. The wait sits at that fixed point of every frame, so the output is the
+same whatever the worker's timing. The keyframe frame's pose is written after its BA, i.e. together
+with the next frame's; `finish()` applies a pending result.
 
 Each call of `process(frame)` returns the frame's ``T_wc`` (camera -> world) written in that call,
 or None (not tracked, waiting for initialisation, or a pipelined keyframe whose pose comes with the
@@ -87,7 +87,8 @@ class _InitState:
 @dataclass
 class _PendingBA:
     """A local BA handed to the worker at keyframe `kf` (frame `index`, `timestamp`), not yet
-    applied; ``T_kf`` is the keyframe's pose (T_cw) it was prepared with."""
+    applied; ``T_kf`` is the keyframe's pose (T_cw) it was prepared with (written for that frame if
+    the worker fails)."""
 
     kf_id: int
     index: int
@@ -279,12 +280,16 @@ class VisualOdometry:
         kps, uv = kps[ok], uv[ok]
         return self.tracks.add(kps, uv, np.broadcast_to(np.eye(2), (len(kps), 2, 2)).copy())
 
+    def _point_rows(self):
+        """(index in the map's point arrays (N,), has a map point (N,)) of the live tracks."""
+        idx, has_point = self.map.points.index(self.tracks.point_id)
+        return idx, has_point & (self.tracks.point_id >= 0)
+
     def _track_live(self, cur: _Frame, T_pred, T_last, median_depth: float):
         """Tracker step for all live tracks (search centres from the predicted pose); returns the
         TrackedFrame, and the map-point lookups (idx, has_point)."""
         tr = self.tracks
-        idx, has_point = self.map.points.index(tr.point_id)
-        has_point &= tr.point_id >= 0
+        idx, has_point = self._point_rows()
         xyz = np.where(has_point[:, None], self.map.points.xyz[idx] if len(self.map.points) else 0.0, 0.0)
         if T_pred is None:
             predicted = tr.uv_d
@@ -512,6 +517,12 @@ class VisualOdometry:
         T_last = self._T_last
         T_pred = self._predict(cur.index)
         tf, idx, has_point = self._track_live(cur, T_pred, T_last, self._median_depth(T_last))
+        if self._pending is not None:  # the fixed point where a pipelined BA is applied
+            t0 = time.perf_counter()
+            self._apply_pending()
+            self.timings["mapping"] += time.perf_counter() - t0
+            T_pred = self._predict(cur.index)  # from the refined keyframe, as without the pipeline
+            idx, has_point = self._point_rows()  # culling moved the points' rows
         newest = self.map.newest
         if newest.pending_cov.any():
             rows, found = newest.rows_of_tracks(self.tracks.track_id)
@@ -541,11 +552,6 @@ class VisualOdometry:
         self.tracks.update(tf.uv_d[keep], tf.uv[keep], tf.cov[keep], tf.info[keep])
         self._set_last(cur.index, T)
         self._since_kf += 1
-        if self._pending is not None:  # the fixed point where a pipelined BA is applied
-            t0 = time.perf_counter()
-            self._apply_pending()
-            self.timings["mapping"] += time.perf_counter() - t0
-            T = self._T_last
         n_mapped = int(self.tracks.mapped.sum())
         baseline = np.linalg.norm(tri.camera_centre(T) - newest.centre) / max(self._median_depth(T), 1e-9)
         if lm.need_keyframe(self.config.mapping, self._since_kf, n_mapped, self._mapped_at_kf, len(self.tracks),
@@ -614,35 +620,22 @@ class VisualOdometry:
             self.timings["ba_wait"] += time.perf_counter() - t0
 
     def _apply_pending(self) -> None:
-        """Apply the pending local BA (by id), cull, write the keyframe frame's row with the refined
-        pose, and move the newest tracked frame's pose (if it is a later frame, tracked against the
-        pre-BA map) with the keyframe's correction, keeping its pose relative to the keyframe."""
+        """Apply the pending local BA (by id), cull, and write the keyframe frame's row with the
+        refined pose, which becomes the last tracked pose (the keyframe is still the newest tracked
+        frame: this runs before the next frame's pose-only step)."""
         p, out = self._take_pending()
         kf = self.map.keyframes[p.kf_id]
         ba = lm.apply_local_ba(self.map, p.problem, out)
         # the tracked-points reference of the keyframe decision counts after culling, as when the BA
-        # runs inside the keyframe step
+        # runs inside the keyframe step (the live tracks are still those of the keyframe)
         self._mapped_at_kf -= self._after_local_ba(kf, ba)
         self._emit(p.index, p.timestamp, kf.T_cw)
-        if self._last_index == p.index:
-            self._T_last = kf.T_cw
-            return
-        if self._before_index == p.index:
-            self._T_before = kf.T_cw
-        self._T_last = orthonormalised(self._T_last @ se3_inverse(p.T_kf) @ kf.T_cw)
-
-    def _discard_pending(self) -> None:
-        """Wait for a pending local BA and drop its result (tracking was lost): the keyframe frame
-        keeps its pose-only pose."""
-        if self._pending is not None:
-            p, _ = self._take_pending()
-            self._emit(p.index, p.timestamp, p.T_kf)
+        self._T_last = kf.T_cw
 
     def _lost(self, cur: _Frame, reason: str) -> None:
         """Tracking failed at `cur`: retire the map and initialise anew from the last tracked frame."""
         log.info("frame %d: tracking lost (%s); re-initialising from frame %d", cur.index, reason, self._last_index)
         self.counters["losses"] += 1
-        self._discard_pending()
         self._retire(self.map.keyframe_list())
         self.map = Map(self.config.mapping.max_keyframes)
         self.state = INITIALISING
