@@ -168,7 +168,7 @@ MB_INLINE void clamp_eigenvalues(double a, double b, double c, const double *p, 
 #undef MB_ISA
 #undef MB_ENTRY_TARGET
 
-typedef void (*covariance_fn)(MB_ARGS);
+typedef int (*covariance_fn)(MB_ARGS);
 static covariance_fn pick_instance(void)
 {
     __builtin_cpu_init();
@@ -235,6 +235,7 @@ static struct {
     int running;                /* helpers inside the job (atomic; changed under lock) */
     int caller_waits;           /* the caller sleeps on done */
     int64_t next;               /* first map of the next chunk (atomic) */
+    int status;                 /* the chunks' return codes, ORed (atomic) */
     job_args job;
 } pool = { .lock = PTHREAD_MUTEX_INITIALIZER, .busy = PTHREAD_MUTEX_INITIALIZER, .wake = PTHREAD_COND_INITIALIZER,
             .done = PTHREAD_COND_INITIALIZER };
@@ -253,12 +254,12 @@ static double now_ns(void)
     return 1e9 * (double)t.tv_sec + (double)t.tv_nsec;
 }
 
-/* maps [a, b) of the job: every array offset to map a */
-static void run_range(const job_args *j, int64_t a, int64_t b)
+/* maps [a, b) of the job: every array offset to map a; the instance's return code */
+static int run_range(const job_args *j, int64_t a, int64_t b)
 {
     const int64_t cells = (int64_t)j->H * j->W;
 #define MB_AT(p, per_map) ((p) ? (p) + a * (per_map) : NULL)
-    instance(j->C + a * cells, MB_AT(j->valid, cells), b - a, j->H, j->W, j->mode, j->params, MB_AT(j->mu, 2),
+    return instance(j->C + a * cells, MB_AT(j->valid, cells), b - a, j->H, j->W, j->mode, j->params, MB_AT(j->mu, 2),
              MB_AT(j->peak, 1), MB_AT(j->peak_flags, 1), MB_AT(j->Sigma, 4), MB_AT(j->eig, 2), MB_AT(j->raw, 4),
              MB_AT(j->mean_offset, 2), MB_AT(j->flags, 1));
 #undef MB_AT
@@ -270,7 +271,9 @@ static void run_chunks(const job_args *j)
         int64_t a = __atomic_fetch_add(&pool.next, MB_CHUNK, __ATOMIC_RELAXED);
         if (a >= j->n)
             return;
-        run_range(j, a, a + MB_CHUNK < j->n ? a + MB_CHUNK : j->n);
+        int code = run_range(j, a, a + MB_CHUNK < j->n ? a + MB_CHUNK : j->n);
+        if (code)
+            __atomic_or_fetch(&pool.status, code, __ATOMIC_RELAXED);
     }
 }
 
@@ -361,7 +364,7 @@ int mb_pool_helpers(void)
  * peak_flags (n, BORDER_PEAK). With MB_MOMENTS: Sigma, raw (n, 4), eig, mean_offset (n, 2),
  * flags (n; FLAT NAN EMPTY UNDERFLOW CLAMPED_MAX). params: see the P_ enum. Outputs a mode does not
  * write may be NULL. threads: the most threads to use, the caller's included (see "Threads").
- * Returns 0, or -1 when H or W is outside [1, MB_MAX_SIDE]. Thread-safe. */
+ * Returns 0; -1 when H or W is outside [1, MB_MAX_SIDE], -2 when out of memory. Thread-safe. */
 int mb_covariance(MB_ARGS, int32_t threads)
 {
     if (H > MB_MAX_SIDE || W > MB_MAX_SIDE || H < 1 || W < 1)
@@ -370,15 +373,14 @@ int mb_covariance(MB_ARGS, int32_t threads)
     int64_t helpers = threads - 1, spare_chunks = (n - 1) / MB_CHUNK; /* no helper without a chunk for it */
     helpers = helpers < spare_chunks ? helpers : spare_chunks;
     helpers = helpers < MB_MAX_HELPERS ? helpers : MB_MAX_HELPERS;
-    if (helpers <= 0 || pthread_mutex_trylock(&pool.busy) != 0) {
-        run_range(&job, 0, n);
-        return 0;
-    }
+    if (helpers <= 0 || pthread_mutex_trylock(&pool.busy) != 0)
+        return run_range(&job, 0, n);
     pthread_mutex_lock(&pool.lock);
     while (pool.helpers < helpers && start_helper())
         pool.helpers++;
     pool.job = job;
     __atomic_store_n(&pool.next, 0, __ATOMIC_RELAXED);
+    __atomic_store_n(&pool.status, 0, __ATOMIC_RELAXED);
     pool.wanted = (int)helpers;
     pool.joined = 0;
     pool.open = 1;
@@ -405,8 +407,9 @@ int mb_covariance(MB_ARGS, int32_t threads)
         }
         cpu_relax();
     }
+    int status = __atomic_load_n(&pool.status, __ATOMIC_RELAXED);
     pthread_mutex_unlock(&pool.busy);
-    return 0;
+    return status;
 }
 
 #else /* ======== MB_KERNEL_PASS: one instance of the kernel, vectors of VL floats ======== */
@@ -417,10 +420,8 @@ int mb_covariance(MB_ARGS, int32_t threads)
 #define MB_CAT(a, b) MB_CAT2(a, b)
 #define vfloat MB_CAT(vfloat, MB_ISA)
 #define vint MB_CAT(vint, MB_ISA)
-#define vbyte MB_CAT(vbyte, MB_ISA)
-#define vshort MB_CAT(vshort, MB_ISA)
 #define load_floats MB_CAT(load_floats, MB_ISA)
-#define load_valid MB_CAT(load_valid, MB_ISA)
+#define load_mask MB_CAT(load_mask, MB_ISA)
 #define mask_at MB_CAT(mask_at, MB_ISA)
 #define select_f MB_CAT(select_f, MB_ISA)
 #define select_i MB_CAT(select_i, MB_ISA)
@@ -445,8 +446,6 @@ MB_INLINE int padded(int n) { return (n + VL - 1) / VL * VL; }
  * combined with & or | make GCC 12 work lane by lane, so every select takes one comparison. */
 typedef float vfloat __attribute__((vector_size(4 * VL)));
 typedef int32_t vint __attribute__((vector_size(4 * VL)));
-typedef uint8_t vbyte __attribute__((vector_size(VL)));
-typedef uint16_t vshort __attribute__((vector_size(2 * VL)));
 
 MB_INLINE vfloat load_floats(const float *p)
 {
@@ -455,17 +454,16 @@ MB_INLINE vfloat load_floats(const float *p)
     return x;
 }
 
-/* -1 on the lanes whose mask byte is set, 0 elsewhere (widened in two steps: GCC 12 scalarises a
- * direct 8 -> 32 bit conversion) */
-MB_INLINE vint load_valid(const uint8_t *p)
+/* VL mask words (-1 on valid cells, 0 elsewhere: see widen_mask) */
+MB_INLINE vint load_mask(const int32_t *p)
 {
-    vbyte b;
-    memcpy(&b, p, sizeof b);
-    return __builtin_convertvector(__builtin_convertvector(b, vshort), vint) != 0;
+    vint m;
+    memcpy(&m, p, sizeof m);
+    return m;
 }
 
-/* v + i, or NULL for no mask */
-MB_INLINE const uint8_t *mask_at(const uint8_t *v, int64_t i) { return v ? v + i : NULL; }
+/* ok + i, or NULL for no mask */
+MB_INLINE const int32_t *mask_at(const int32_t *ok, int64_t i) { return ok ? ok + i : NULL; }
 
 MB_INLINE vfloat select_f(vint m, vfloat a, vfloat b) { return (vfloat)((m & (vint)a) | (~m & (vint)b)); }
 MB_INLINE vint select_i(vint m, vint a, vint b) { return (m & a) | (~m & b); }
@@ -510,12 +508,12 @@ MB_INLINE vfloat exp2_normal(vfloat y)
 
 typedef struct { vfloat hi, lo, sum; vint at; } scan_lanes;
 
-/* the lanes updated with the VL cells c[0..VL) (masked: mask bytes v), cell indices `at` */
-MB_INLINE void scan_vector(scan_lanes *s, const float *c, const uint8_t *v, int masked, vint at)
+/* the lanes updated with the VL cells c[0..VL) (masked: mask words ok), cell indices `at` */
+MB_INLINE void scan_vector(scan_lanes *s, const float *c, const int32_t *ok_words, int masked, vint at)
 {
     vfloat x = load_floats(c), x_hi = x, x_lo = x, x_sum = x;
     if (masked) {
-        vint ok = load_valid(v);
+        vint ok = load_mask(ok_words);
         x_hi = select_f(ok, x, splat_f(-INFINITY));
         x_lo = select_f(ok, x, splat_f(INFINITY));
         x_sum = select_f(ok, x, splat_f(0.0f));
@@ -527,7 +525,8 @@ MB_INLINE void scan_vector(scan_lanes *s, const float *c, const uint8_t *v, int 
     s->sum += x_sum;
 }
 
-MB_INLINE map_stats scan_map(const float *c, const uint8_t *v, int masked, int32_t n)
+/* ok: the map's mask words (masked), else NULL */
+MB_INLINE map_stats scan_map(const float *c, const int32_t *ok, int masked, int32_t n)
 {
     scan_lanes w[SCAN_WAYS];
     for (int k = 0; k < SCAN_WAYS; k++)
@@ -536,21 +535,21 @@ MB_INLINE map_stats scan_map(const float *c, const uint8_t *v, int masked, int32
     vint at = LANE_INDEX; /* cell indices of the lanes at i */
     for (; i + SCAN_WAYS * VL <= n; i += SCAN_WAYS * VL, at += SCAN_WAYS * VL)
         for (int k = 0; k < SCAN_WAYS; k++)
-            scan_vector(&w[k], c + i + k * VL, mask_at(v, i + k * VL), masked, at + k * VL);
+            scan_vector(&w[k], c + i + k * VL, mask_at(ok, i + k * VL), masked, at + k * VL);
     for (; i + VL <= n; i += VL, at += VL)
-        scan_vector(&w[0], c + i, mask_at(v, i), masked, at);
+        scan_vector(&w[0], c + i, mask_at(ok, i), masked, at);
     if (i < n && n >= VL) /* the last n % VL cells: the map's last VL cells again (max, min, NaN and
                               first index do not mind a cell seen twice) */
-        scan_vector(&w[1], c + n - VL, mask_at(v, n - VL), masked, at - (VL - (n - i)));
+        scan_vector(&w[1], c + n - VL, mask_at(ok, n - VL), masked, at - (VL - (n - i)));
     for (int j = 0; i < n && n < VL; i++, j++) { /* a map of fewer than VL cells, one by one */
         float x = c[i];
-        int ok = !masked || v[i];
-        if (ok && x > w[0].hi[j]) {
+        int valid = !masked || ok[i];
+        if (valid && x > w[0].hi[j]) {
             w[0].hi[j] = x;
             w[0].at[j] = i;
         }
-        w[0].lo[j] = ok && x < w[0].lo[j] ? x : w[0].lo[j];
-        w[0].sum[j] += ok ? x : 0.0f;
+        w[0].lo[j] = valid && x < w[0].lo[j] ? x : w[0].lo[j];
+        w[0].sum[j] += valid ? x : 0.0f;
     }
     for (int k = 1; k < SCAN_WAYS; k++) { /* merged lane by lane: the larger max, or the first of a tie */
         scan_lanes *a = &w[0], *b = &w[k];
@@ -571,7 +570,7 @@ MB_INLINE map_stats scan_map(const float *c, const uint8_t *v, int masked, int32
         sum_nan |= w[0].sum[j] != w[0].sum[j];
     }
     if (sum_nan) { /* rare: the first valid NaN, if there is one, wins */
-        for (i = 0; i < n && !((!masked || v[i]) && c[i] != c[i]); i++)
+        for (i = 0; i < n && !((!masked || ok[i]) && c[i] != c[i]); i++)
             ;
         if (i < n) {
             s.nan = 1;
@@ -613,8 +612,8 @@ MB_INLINE void window_axis(double m, int n, double cell, double inv2s2, float ou
         out[0][i] = out[1][i] = out[2][i] = 0.0f;
 }
 
-/* col_a += g_a E for the VL cells cr[0..VL) of one block row (vr: their mask bytes) */
-MB_INLINE void add_block_row(const float *cr, const uint8_t *vr, int kind, float scale, float shift, float floor_,
+/* col_a += g_a E for the VL cells cr[0..VL) of one block row (ok: their mask words) */
+MB_INLINE void add_block_row(const float *cr, const int32_t *ok, int kind, float scale, float shift, float floor_,
                              float g0, float g1, float g2, vfloat col[3])
 {
     vfloat e;
@@ -625,7 +624,7 @@ MB_INLINE void add_block_row(const float *cr, const uint8_t *vr, int kind, float
         e = exp2_normal(select_f(l < floor_, splat_f(floor_), l));
     }
     if (kind == E_EXP_MASKED || kind == E_ONES_MASKED)
-        e = select_f(load_valid(vr), e, splat_f(0.0f));
+        e = select_f(load_mask(ok), e, splat_f(0.0f));
     col[0] += g0 * e;
     col[1] += g1 * e;
     col[2] += g2 * e;
@@ -637,18 +636,18 @@ MB_INLINE void add_block_row(const float *cr, const uint8_t *vr, int kind, float
  * rows are read, then acc_ab += col_a gx_b. A block's lanes past W read the next row's cells (or,
  * past the map's end, a copy padded with pad_value, E = 1), which meet gx = 0.
  * gx: zero from W up to padded(W). kind is a constant at every call: each kind compiles apart. */
-MB_INLINE void window_moment_sums(const float *c, const uint8_t *v, int H, int W, int kind, float scale, float shift,
+MB_INLINE void window_moment_sums(const float *c, const int32_t *ok, int H, int W, int kind, float scale, float shift,
                                   float floor_, float pad_value, float gx[3][AXIS_LEN], float gy[3][AXIS_LEN],
                                   double M[3][3])
 {
     const int64_t n = (int64_t)H * W, tail_base = n - VL;
     float tail_c[2 * VL];
-    uint8_t tail_v[2 * VL];
+    int32_t tail_ok[2 * VL];
     for (int i = 0; i < 2 * VL; i++) { /* cells [n - VL, n), then padding */
         int64_t cell = tail_base + i;
         int inside = cell >= 0 && cell < n;
         tail_c[i] = inside ? c[cell] : pad_value;
-        tail_v[i] = inside && v ? v[cell] : 0; /* read with the masked kinds only */
+        tail_ok[i] = inside && ok ? ok[cell] : 0; /* read with the masked kinds only */
     }
     vfloat acc[3][3] = { { { 0 } } };
     for (int x0 = 0; x0 < W; x0 += VL) {
@@ -658,11 +657,11 @@ MB_INLINE void window_moment_sums(const float *c, const uint8_t *v, int H, int W
         y_in = y_in > H ? H : y_in;
         for (int y = 0; y < y_in; y++) {
             int64_t at = (int64_t)y * W + x0;
-            add_block_row(c + at, mask_at(v, at), kind, scale, shift, floor_, gy[0][y], gy[1][y], gy[2][y], col);
+            add_block_row(c + at, mask_at(ok, at), kind, scale, shift, floor_, gy[0][y], gy[1][y], gy[2][y], col);
         }
         for (int y = (int)y_in; y < H; y++) {
             int64_t at = (int64_t)y * W + x0 - tail_base;
-            add_block_row(tail_c + at, tail_v + at, kind, scale, shift, floor_, gy[0][y], gy[1][y], gy[2][y], col);
+            add_block_row(tail_c + at, tail_ok + at, kind, scale, shift, floor_, gy[0][y], gy[1][y], gy[2][y], col);
         }
         for (int b = 0; b < 3; b++) {
             vfloat g = load_floats(gx[b] + x0);
@@ -679,20 +678,28 @@ MB_INLINE void window_moment_sums(const float *c, const uint8_t *v, int H, int W
         }
 }
 
-/* The kernel on maps [0, n): see mb_covariance (the entry of this instance) */
-MB_ENTRY_TARGET static void covariance_body(MB_ARGS)
+/* The kernel on maps [0, n): see mb_covariance (the entry of this instance). Returns 0, or -2 when
+ * the mask words of a masked map find no memory. */
+MB_ENTRY_TARGET static int covariance_body(MB_ARGS)
 {
     const int64_t cells = (int64_t)H * W;
     const float scale = (float)(params[P_INV_TAU] * LOG2E), flat_span = (float)params[P_FLAT_SPAN];
     const float floor2 = fmaxf((float)(params[P_FLOOR] * LOG2E), EXP2_MIN);
     float gx[3][AXIS_LEN], gy[3][AXIS_LEN];
+    int32_t *ok = NULL; /* the mask of the current masked map as words, -1 / 0 (the vectors load them) */
     for (int64_t k = 0; k < n; k++) {
         const float *c = C + k * cells;
         const uint8_t *v = valid ? valid + k * cells : NULL;
         if (v && all_valid(v, cells))
             v = NULL; /* most maps are not cut by the image border: the cheaper unmasked loops */
+        if (v) {
+            if (!ok && !(ok = malloc(sizeof(int32_t) * cells)))
+                return -2;
+            for (int64_t i = 0; i < cells; i++)
+                ok[i] = -(int32_t)(v[i] != 0);
+        }
         /* two inlined copies of the scan: the unmasked one compiles without the mask */
-        map_stats s = v ? scan_map(c, v, 1, (int32_t)cells) : scan_map(c, NULL, 0, (int32_t)cells);
+        map_stats s = v ? scan_map(c, ok, 1, (int32_t)cells) : scan_map(c, NULL, 0, (int32_t)cells);
         if (mode & MB_LOCATE) {
             double off[2];
             int border = subpixel_offset(c, v, H, W, s.idx, off);
@@ -710,11 +717,11 @@ MB_ENTRY_TARGET static void covariance_body(MB_ARGS)
         window_axis(mu[2 * k + 1], H, params[P_CELL], params[P_INV2S2], gy);
         float shift = -s.max * scale;
         if (bad && v)
-            window_moment_sums(c, v, H, W, E_ONES_MASKED, 0.0f, 0.0f, 0.0f, 0.0f, gx, gy, M);
+            window_moment_sums(c, ok, H, W, E_ONES_MASKED, 0.0f, 0.0f, 0.0f, 0.0f, gx, gy, M);
         else if (bad)
             window_moment_sums(c, NULL, H, W, E_ONES, 0.0f, 0.0f, 0.0f, 0.0f, gx, gy, M);
         else if (v)
-            window_moment_sums(c, v, H, W, E_EXP_MASKED, scale, shift, floor2, s.max, gx, gy, M);
+            window_moment_sums(c, ok, H, W, E_EXP_MASKED, scale, shift, floor2, s.max, gx, gy, M);
         else
             window_moment_sums(c, NULL, H, W, E_EXP, scale, shift, floor2, s.max, gx, gy, M);
         double Z = M[0][0];
@@ -740,6 +747,8 @@ MB_ENTRY_TARGET static void covariance_body(MB_ARGS)
         flags[k] = (flat ? MB_FLAT : 0) | (nan_row ? MB_NAN : 0) | (empty_row ? MB_EMPTY : 0) |
                    (underflow ? MB_UNDERFLOW : 0) | (ev[0] >= (float)params[P_EIG_MAX] ? MB_CLAMPED_MAX : 0);
     }
+    free(ok);
+    return 0;
 }
 
 #endif /* MB_KERNEL_PASS */

@@ -160,7 +160,7 @@ def covariance(C: torch.Tensor, valid: torch.Tensor | None, mode: int, params: K
     code = _kernel()(ptrs[0], ptrs[1], N, H, W, mode, c_params, *ptrs[2:], torch.get_num_threads())
     if code:
         raise SolverError(f"covariance fast path: kernel returned {code} for maps {tuple(C.shape)} "
-                          f"(side outside [1, {_state['max_side']}])")
+                          f"(-1: side outside [1, {_state['max_side']}], -2: out of memory)")
     return out
 
 
