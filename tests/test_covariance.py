@@ -198,6 +198,17 @@ def test_subpixel_fit_is_exact_for_a_sampled_quadratic(rng):
     assert (flags == 0).all()
 
 
+def test_subpixel_fit_of_float32_maps_near_the_largest_float(rng):
+    # the fit is scale-invariant: a quadratic scaled to ~3e38 has the same peak as the unscaled one
+    # (its float32 products would overflow to inf / inf = NaN)
+    m = torch.tensor([[20.3, 18.8]], dtype=torch.float64)
+    d = grid()[None] - m[:, None, None, :]
+    C = 1.0 - 0.01 * (d * d).sum(-1)
+    mu, _, flags = subpixel_peak((C * 3e38).float())
+    torch.testing.assert_close(mu, subpixel_peak(C.float())[0], rtol=0, atol=1e-5)
+    assert torch.isfinite(mu).all() and (flags == 0).all()
+
+
 def test_subpixel_on_a_ridge_refines_only_across_it():
     # a ridge along x (no curvature in x): y refined exactly, x stays at the integer argmax
     X = grid()

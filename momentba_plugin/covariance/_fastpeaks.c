@@ -78,7 +78,7 @@ MB_INLINE int all_valid(const uint8_t *v, int64_t n)
 MB_INLINE int subpixel_offset(const float *c, const uint8_t *v, int H, int W, int64_t idx, double off[2])
 {
     int ix = (int)(idx % W), iy = (int)(idx / W);
-    float f[9], sum = 0.0f;
+    float f[9];
     off[0] = off[1] = 0.0;
     if (ix <= 0 || ix >= W - 1 || iy <= 0 || iy >= H - 1)
         return 1;
@@ -87,10 +87,9 @@ MB_INLINE int subpixel_offset(const float *c, const uint8_t *v, int H, int W, in
         if (v && !v[cell])
             return 1;
         f[k] = c[cell];
-        sum += f[k];
+        if (!isfinite(f[k])) /* each value: a float sum of nine values near 3e38 would overflow */
+            return 1;
     }
-    if (!isfinite(sum))
-        return 1;
     double s = 0.0;
     for (int k = 0; k < 9; k++)
         s += f[k];

@@ -88,8 +88,9 @@ def subpixel_offset(C: torch.Tensor, idx: torch.Tensor,
     f = torch.gather(C.flatten(1), 1, flat_idx)  # (N, 9) row-major 3x3
     if valid is not None:
         border |= ~torch.gather(valid.flatten(1), 1, flat_idx).all(1)
-    border |= ~torch.isfinite(f.sum(1))  # a NaN / inf among the nine
-    f = f.masked_fill(border[:, None], 0.0)
+    border |= ~torch.isfinite(f).all(1)  # a NaN / inf among the nine (each: a float32 sum may overflow)
+    # the fit in float64 (as the compiled kernel does it): float32 products of values near 3e38 overflow
+    f = f.masked_fill(border[:, None], 0.0).to(torch.float64)
 
     coef = f @ _FIT.to(f)
     slope, e, curv = coef[:, 0:2], coef[:, 2:3], coef[:, 3:5]  # (b, c), e, (d, g)
@@ -99,7 +100,7 @@ def subpixel_offset(C: torch.Tensor, idx: torch.Tensor,
     convex = curv >= 0
     axis_step = (slope / (-2.0 * curv.masked_fill(convex, -1.0))).masked_fill(convex, 0.0)  # -b / 2d, -c / 2g
     off = torch.where(peak2d, newton, axis_step).clamp(-0.5, 0.5)  # border maps have f = 0, hence offset 0
-    return off, border
+    return off.to(C.dtype), border
 
 
 def _neighbour_offsets(W: int, device) -> torch.Tensor:
