@@ -133,10 +133,11 @@ class MappingConfig:
     cull_found_ratio: float = 0.25
     #: keyframes kept with their observations; older ones keep only their pose (in the outputs)
     max_keyframes: int = 30
-    #: solve each keyframe's local BA in a worker while the next frame is tracked; the result is
-    #: applied at a fixed point of that frame (after its pose-only step, before its keyframe
-    #: decision), so the output does not depend on the worker's timing; the keyframe frame's pose is
-    #: written one frame later (odometry.py). False: the BA runs inside the keyframe step
+    #: solve each keyframe's local BA in a worker while the next frame runs its tracker step; the
+    #: result is applied at a fixed point of that frame (after the tracker, before pose-only), so
+    #: the output does not depend on the worker's timing; the keyframe frame's pose is written one
+    #: frame later (odometry.py). TartanAir P000 ncc 12.3 -> 19.0 fps, accuracy within the
+    #: run-to-run spread (README "VO speed"). False: the BA runs inside the keyframe step
     pipelined_ba: bool = False
     #: where a pipelined BA runs: "process" (a child process, no GIL shared with the tracker) or
     #: "thread" (vo/mapping_worker.py)
