@@ -45,5 +45,7 @@ mapping:
   new_point_min_variance_px2: 1.0
   cull_found_ratio: 0.25
   max_keyframes: 30
+  pipelined_ba: false
+  ba_worker: process
 output:
   json_every: 100
