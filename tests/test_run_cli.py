@@ -3,10 +3,10 @@ import json
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
+from conftest import interrupt_when_written
 
 from momentba_plugin.cli import main
 from momentba_plugin.io.trajectory import read_trajectory
@@ -59,19 +59,7 @@ def test_sigterm_leaves_a_valid_trajectory_of_the_frames_done(tmp_path):
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-c", SIGTERM_SCRIPT, str(out)])
     traj = out / "trajectory.txt"
-    deadline = time.time() + 120
-    try:
-        while time.time() < deadline:
-            if traj.exists() and len(traj.read_text().splitlines()) > 30:
-                break
-            if proc.poll() is not None:
-                pytest.fail(f"run ended early with {proc.returncode}")
-            time.sleep(0.2)
-        proc.send_signal(signal.SIGTERM)
-        rc = proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    rc = interrupt_when_written(proc, traj, 30, lambda: proc.send_signal(signal.SIGTERM))
     assert rc == 130
     data = json.loads((out / "run.json").read_text())
     assert data["status"] == "interrupted" and data["frames_processed"] < 3000

@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import interrupt_when_written
 
 from momentba_plugin.errors import SolverError
 from momentba_plugin.io.trajectory import read_trajectory
@@ -284,19 +285,8 @@ def test_sigterm_to_the_process_group_leaves_a_valid_trajectory_and_no_worker(tm
     out, pid_file = tmp_path / "out", tmp_path / "worker.pid"
     proc = subprocess.Popen([sys.executable, "-c", SIGTERM_SCRIPT, str(out), str(pid_file)], start_new_session=True)
     traj = out / "trajectory.txt"
-    deadline = time.time() + 120
-    try:
-        while time.time() < deadline:
-            if traj.exists() and len(traj.read_text().splitlines()) > 40:
-                break
-            if proc.poll() is not None:
-                pytest.fail(f"run ended early with {proc.returncode}")
-            time.sleep(0.2)
-        os.killpg(proc.pid, signal.SIGTERM)  # as a terminal or `timeout` does: parent and worker
-        rc = proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    # SIGTERM to the group, as a terminal or `timeout` does: parent and worker
+    rc = interrupt_when_written(proc, traj, 40, lambda: os.killpg(proc.pid, signal.SIGTERM))
     assert rc == 130
     data = json.loads((out / "run.json").read_text())
     assert data["status"] == "interrupted" and data["mapping_worker"]["jobs"] > 0
