@@ -136,7 +136,7 @@ class MappingConfig:
     #: solve each keyframe's local BA in a worker while the next frame runs its tracker step; the
     #: result is applied at a fixed point of that frame (after the tracker, before pose-only), so
     #: the output does not depend on the worker's timing; the keyframe frame's pose is written one
-    #: frame later (odometry.py). TartanAir P000 ncc 12.3 -> 19.0 fps, accuracy within the
+    #: frame later (odometry.py). TartanAir P000 ncc 15-16 -> 22.5-23.9 fps on a quiet machine, accuracy within the
     #: run-to-run spread (README "VO speed"). False: the BA runs inside the keyframe step
     pipelined_ba: bool = False
     #: where a pipelined BA runs: "process" (a child process, no GIL shared with the tracker) or
