@@ -86,13 +86,18 @@ def _rodrigues_coefficients(theta: np.ndarray):
     return A, B, C
 
 
+def _identity_plus(a: np.ndarray, W: np.ndarray, b: np.ndarray, W2: np.ndarray) -> np.ndarray:
+    """``I + a W + b W²`` with per-matrix coefficients a, b (...,): the Rodrigues-type series."""
+    return np.eye(3) + a[..., None, None] * W + b[..., None, None] * W2
+
+
 def so3_exp(w) -> np.ndarray:
     """Rotation matrix of the rotation vector ``w`` (radians); (..., 3) -> (..., 3, 3)."""
     w = _as_vectors(w, 3, "so3_exp(w)")
     theta = np.linalg.norm(w, axis=-1)
     A, B, _ = _rodrigues_coefficients(theta)
     W = hat(w)
-    return np.eye(3) + A[..., None, None] * W + B[..., None, None] * (W @ W)
+    return _identity_plus(A, W, B, W @ W)
 
 
 def so3_log(R) -> np.ndarray:
@@ -120,7 +125,7 @@ def so3_left_jacobian(w) -> np.ndarray:
     theta = np.linalg.norm(w, axis=-1)
     _, B, C = _rodrigues_coefficients(theta)
     W = hat(w)
-    return np.eye(3) + B[..., None, None] * W + C[..., None, None] * (W @ W)
+    return _identity_plus(B, W, C, W @ W)
 
 
 def so3_left_jacobian_inv(w) -> np.ndarray:
@@ -208,9 +213,8 @@ def se3_exp(xi) -> np.ndarray:
     A, B, C = _rodrigues_coefficients(np.linalg.norm(phi, axis=-1))
     W = hat(phi)  # so3_exp and so3_left_jacobian of phi, sharing W, W^2 and the coefficients
     W2 = W @ W
-    R = np.eye(3) + A[..., None, None] * W + B[..., None, None] * W2
-    J = np.eye(3) + B[..., None, None] * W + C[..., None, None] * W2
-    return make_pose(R, (J @ rho[..., None])[..., 0])
+    J = _identity_plus(B, W, C, W2)
+    return make_pose(_identity_plus(A, W, B, W2), (J @ rho[..., None])[..., 0])
 
 
 def se3_log(T) -> np.ndarray:
