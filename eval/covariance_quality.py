@@ -47,7 +47,9 @@ from momentba_plugin.commands.calibrate import fit_population, population, seque
 from momentba_plugin.covariance.calibration import Samples, covariances, match_errors, sample_peaks  # noqa: E402
 from momentba_plugin.covariance.nees import CHI2_2_95, nees  # noqa: E402
 from momentba_plugin.frontend.tracker import SimilarityTracker  # noqa: E402
+from momentba_plugin.errors import DatasetError  # noqa: E402
 from momentba_plugin.io import load_sequence  # noqa: E402
+from momentba_plugin.io.images import read_unchanged  # noqa: E402
 
 TRAIN = ["synthetic:room:{n}:1", "synthetic:corridor:{n}:1"]
 HELD_OUT = ["synthetic:office:{n}:2", "synthetic:warehouse:{n}:2", "synthetic:boxes:{n}:2", "synthetic:street:{n}:2"]
@@ -68,12 +70,10 @@ def hpatches_samples(tracker, folder: Path, target: int, offset=6.0, seed=0, cor
     """The tracker's keypoints of image 1 tracked into image `target` from truth + uniform(+-offset).
     correction: None, or a function moving the homography's truth (M, 2) px in image `target`
     (`eval/hpatches_truth.py`)."""
-    import cv2
-
-    img1 = cv2.imread(str(folder / "1.ppm"))
-    imgk = cv2.imread(str(folder / f"{target}.ppm"))
+    img1 = read_unchanged(folder / "1.ppm")
+    imgk = read_unchanged(folder / f"{target}.ppm")
     kps = tracker.detect(img1)
-    H = np.loadtxt(folder / f"H_1_{target}")
+    H = load_homography(folder, target)
     p = np.c_[kps, np.ones(len(kps))] @ H.T
     truth = p[:, :2] / p[:, 2:3]
     if correction is not None:
@@ -92,6 +92,18 @@ def dac_check(lam_major, along, bins: int = 10):
     meas = np.array([np.sqrt(np.mean(along[b] ** 2)) for b in parts])
     rho = float(spearmanr(pred, meas).statistic) if np.ptp(pred) > 0 else float("nan")
     return pred, meas, rho
+
+
+def load_homography(folder: Path, k: int) -> np.ndarray:
+    """HPatches' H_1_k (3x3, image 1 -> image k px); DatasetError naming the file otherwise."""
+    path = folder / f"H_1_{k}"
+    try:
+        H = np.loadtxt(path)
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"{path}: expected a 3x3 homography ({exc})") from exc
+    if H.shape != (3, 3):
+        raise DatasetError(f"{path}: expected a 3x3 homography, got shape {H.shape}")
+    return H
 
 
 def quality(samples: Samples, model, peaks, keep) -> dict:

@@ -29,7 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import covariance_quality as cq  # noqa: E402
-from momentba_plugin.errors import DatasetError  # noqa: E402
+from momentba_plugin.frontend.image import to_grey_float32  # noqa: E402
+from momentba_plugin.io.images import read_unchanged  # noqa: E402
 
 HALF_TEMPLATE, SEARCH = 7, 4  # px
 MIN_SCORE = 0.8
@@ -37,21 +38,8 @@ FIELD_DEGREE = 3
 
 
 def grey(path: Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if image is None:
-        raise DatasetError(f"{path}: not a readable image")
-    return image.astype(np.float32)
-
-
-def load_homography(folder: Path, k: int) -> np.ndarray:
-    path = folder / f"H_1_{k}"
-    try:
-        H = np.loadtxt(path)
-    except (OSError, ValueError) as exc:
-        raise DatasetError(f"{path}: expected a 3x3 homography ({exc})") from exc
-    if H.shape != (3, 3):
-        raise DatasetError(f"{path}: expected a 3x3 homography, got shape {H.shape}")
-    return H
+    """Grey float32 0..255 of an image file, as the trackers convert it (DatasetError when unreadable)."""
+    return 255.0 * to_grey_float32(read_unchanged(path), str(path))
 
 
 def residual_field(img1: np.ndarray, imgk: np.ndarray, H: np.ndarray, corners: int = 1200):
@@ -122,7 +110,7 @@ def main(argv=None) -> int:
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     for k in args.targets:
         imgk = grey(args.folder / f"{k}.ppm")
-        H = load_homography(args.folder, k)
+        H = cq.load_homography(args.folder, k)
         points, residuals = residual_field(img1, imgk, H)
         rep = truth_report(points, residuals, imgk.shape)
         fields[k] = (H, fit_field(points, residuals, FIELD_DEGREE, imgk.shape), imgk.shape)

@@ -1,7 +1,7 @@
 """Image and depth-map files, read lazily frame by frame.
 
-`read_image` returns uint8 grey (H, W) or RGB (H, W, 3); `read_depth` returns float32 metres with
-0 where invalid. `FrameReader` is the `Sequence.loader` every file-based dataset uses.
+`read_image` returns uint8 grey (H, W) or RGB (H, W, 3); `read_unchanged` the file's own pixels (as
+OpenCV decodes them: BGR order); `read_depth` returns float32 metres with 0 where invalid. `FrameReader` is the `Sequence.loader` every file-based dataset uses.
 """
 from __future__ import annotations
 
@@ -17,7 +17,10 @@ from momentba_plugin.io.base import Frame
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tiff")
 
 
-def _read_unchanged(path: Path, what: str) -> np.ndarray:
+def read_unchanged(path, what: str = "image") -> np.ndarray:
+    """The file's pixels as OpenCV decodes them (dtype, channels and BGR order kept). Raises
+    DatasetError naming the file (`what` says which kind) when it is missing, empty or corrupt."""
+    path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{what} not found: {path}")
     if path.stat().st_size == 0:
@@ -42,7 +45,7 @@ def read_image(path, grey: Optional[bool] = True) -> np.ndarray:
     the file's own channels (grey stays grey, colour becomes RGB) when None. An alpha channel
     is dropped. Raises DatasetError naming the file when it is missing, empty or corrupt."""
     path = Path(path)
-    img = _to_uint8(_read_unchanged(path, "image"), path)
+    img = _to_uint8(read_unchanged(path, "image"), path)
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[:, :, 0]
     if img.ndim == 3:
@@ -68,7 +71,7 @@ def read_depth(path, scale: float = 1000.0) -> np.ndarray:
             raise DatasetError(f"depth map cannot be read: {path}: {exc}") from exc
         depth[~np.isfinite(depth) | (depth < 0)] = 0.0
     else:
-        raw = _read_unchanged(path, "depth map")
+        raw = read_unchanged(path, "depth map")
         if raw.dtype != np.uint16 or raw.ndim != 2:
             raise DatasetError(f"depth map {path} is {raw.dtype} with shape {raw.shape}, expected one "
                                f"channel of uint16 (depth x {scale:g})")
