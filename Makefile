@@ -3,6 +3,8 @@
 PY      := .venv/bin/python
 STAMP   := .venv/.installed
 TORCH   := torch==2.13.0
+# extras installed into the venv (setup.cfg [options.extras_require])
+EXTRAS  := test
 
 .PHONY: demo test test-slow venv clean
 
@@ -12,7 +14,7 @@ $(STAMP): setup.cfg pyproject.toml setup.py momentba_plugin/covariance/_fastpeak
 	test -x $(PY) || python3 -m venv .venv
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet $(TORCH)
-	$(PY) -m pip install --quiet -e ".[test]"
+	$(PY) -m pip install --quiet -e ".[$(EXTRAS)]"
 	touch $(STAMP)
 
 demo: $(STAMP)
