@@ -1,0 +1,1 @@
+"""Evaluation above `vo/` and `metrics`: experiments, tables, statistics, figures and the HTML report."""
