@@ -191,6 +191,21 @@ def rpe(gt, est, delta: int = 1, align: str = "sim3") -> dict:
     where stats holds `STAT_KEYS`; equals ``evo_rpe -d delta -u f`` with ``-r trans_part``,
     ``angle_deg``, ``angle_rad``.
     """
+    pairs = rpe_pairs(gt, est, delta, align)
+    t_err, r_err = pairs["t_err"], pairs["r_err"]
+    return {
+        "t_rel": error_statistics(t_err),
+        "r_rel": error_statistics(np.rad2deg(r_err)),
+        "r_rel_rad": error_statistics(r_err),
+        "pairs": int(len(t_err)),
+        "scale": pairs["scale"],
+    }
+
+
+def rpe_pairs(gt, est, delta: int = 1, align: str = "sim3") -> dict:
+    """The per-pair errors behind `rpe`: ``{"i", "j"}`` (P,) row indices of the pairs ``(0, d),
+    (d, 2d), ...``, ``"t_err"`` (P,) metres per delta (ground-truth units), ``"r_err"`` (P,)
+    radians, ``"scale"`` of the alignment."""
     delta = _whole_number(delta, "delta")
     gt, est = _check_pair(gt, est)
     if len(gt) < delta + 1:
@@ -199,15 +214,8 @@ def rpe(gt, est, delta: int = 1, align: str = "sim3") -> dict:
     ids = np.arange(0, len(gt), delta)
     i, j = ids[:-1], ids[1:]
     E = _relative_motion_error(gt[i], gt[j], est_aligned[i], est_aligned[j])
-    t_err = np.linalg.norm(E[:, :3, 3], axis=1)
-    r_err = rotation_angle(_nearest_rotation(E[:, :3, :3]))
-    return {
-        "t_rel": error_statistics(t_err),
-        "r_rel": error_statistics(np.rad2deg(r_err)),
-        "r_rel_rad": error_statistics(r_err),
-        "pairs": int(len(i)),
-        "scale": float(scale),
-    }
+    return {"i": i, "j": j, "t_err": np.linalg.norm(E[:, :3, 3], axis=1),
+            "r_err": rotation_angle(_nearest_rotation(E[:, :3, :3])), "scale": float(scale)}
 
 
 def ate(gt, est, align: str = "sim3") -> dict:
