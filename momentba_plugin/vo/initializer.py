@@ -127,7 +127,7 @@ def _translation_observed(best: _Candidate, x1, x2, info, K, model: str, cfg: In
     """'' when enough of the candidate's good points need its translation, else the refusal reason;
     info (N, 2, 2) is the pair information (px^-2) the models were scored with."""
     g = best.good
-    _, explained = fit_rotation(x1[g], x2[g], info[g], K, cfg.chi2_2dof)
+    _, explained = fit_rotation(x1[g], x2[g], info[g], K, cfg.chi2_2dof, seed=cfg.ransac_seed)
     translated = 1.0 - explained.mean()
     if translated < MIN_TRANSLATED_FRACTION:
         return (f"{model}: a pure rotation explains {explained.sum()} of {g.sum()} good points "
