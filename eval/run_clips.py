@@ -1,26 +1,27 @@
 """The README results table: `momentba run` on the shared clips and a synthetic sequence, for each
 front-end and covariance mode, scored with the project's RPE (delta 1, Sim(3)); the OpenCV
-two-view reference (eval/opencv_vo_reference.py) beside it. A command-line front for
-`momentba_plugin.vo.experiment` (what `momentba eval` runs; eval/experiments/shared_clips.yaml is
-the same experiment as a file).
+two-view reference (`momentba_plugin.evaluation.reference`, GT step length) as a row beside them.
+A command-line front for `momentba_plugin.evaluation` (what `momentba eval` runs;
+eval/experiments/shared_clips.yaml is the same experiment as a file).
 
     python eval/run_clips.py [--clips kitti tartanair euroc synthetic] [--frontends ncc orb learned]
                              [--covs constant isotropic anisotropic] [--config eval/configs/default.yaml]
                              [--out eval_out] [--workers N] [--force] [--no-reference]
 
 Each run's outputs stay in OUT/<clip>/<frontend>_<cov>/ (trajectory.txt, keyframes.txt, run.json);
-OUT/results.json and OUT/results.md hold the table, OUT/reference.json the OpenCV reference.
+OUT/results.{md,tex,csv,json} hold the tables (the reference's run folders are OUT/<clip>/opencv_gt-scale/).
 """
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import sys
 from pathlib import Path
 
-from momentba_plugin.vo.experiment import experiment_from_dict, run_experiment, write_results
+from momentba_plugin.evaluation.experiment import experiment_from_dict
+from momentba_plugin.evaluation.pipeline import run_experiment
+from momentba_plugin.evaluation.results import markdown_document, write_results
 
 DATA = Path(os.environ.get("MOMENTBA_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data")).resolve()
 #: clip -> (sequence path, table name)
@@ -30,21 +31,6 @@ CLIPS = {
     "euroc": (DATA / "euroc_V1_01_micro", "EuRoC V1_01 micro"),
     "synthetic": ("synthetic:hospital:150:1", "synthetic hospital 150"),
 }
-
-
-def reference_rows(clips) -> list:
-    """OpenCV two-view reference (gt scale per step) on the real clips: r_rel deg/frame, t_rel m/frame."""
-    sys.path.insert(0, str(Path(__file__).parent))
-    from opencv_vo_reference import evaluate as reference
-
-    rows = []
-    for clip in clips:
-        if clip == "synthetic":
-            continue
-        ref = reference(CLIPS[clip][0])
-        rows.append({"sequence": CLIPS[clip][1], "frames": ref["frames"], "r_rel": ref["gt-scale"]["r_rel"],
-                     "t_rel": ref["gt-scale"]["t_rel"]})
-    return rows
 
 
 def main(argv=None) -> int:
@@ -61,15 +47,11 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.WARNING)
     exp = experiment_from_dict({"sequences": [{"path": str(CLIPS[c][0]), "name": CLIPS[c][1]} for c in args.clips],
                                 "frontends": args.frontends, "covariances": args.covs,
+                                "references": [] if args.no_reference else ["opencv_gt_scale"],
                                 "vo_config": args.config}, "eval/run_clips.py")
     rows = run_experiment(exp, args.out, workers=args.workers, force=args.force)
-    print(write_results(rows, args.out, source="eval/run_clips.py " + " ".join(argv or sys.argv[1:])))
-    if not args.no_reference:
-        ref = reference_rows(args.clips)
-        for r in ref:
-            print(f"OpenCV two-view reference, {r['sequence']}: r_rel {r['r_rel']:.4f} deg/frame, "
-                  f"t_rel {r['t_rel']:.5f} m/frame ({r['frames']} frames)")
-        (Path(args.out) / "reference.json").write_text(json.dumps(ref, indent=1, default=float))
+    _, tables = write_results(rows, exp, args.out)
+    print(markdown_document(tables))
     return 0
 
 

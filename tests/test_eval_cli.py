@@ -1,6 +1,7 @@
-"""`momentba eval`: experiment-file errors, a 2-job run scored like `evaluate_run`, resume, and
---workers 2 against --workers 1."""
+"""`momentba eval`: experiment-file errors, a 2-job run scored like `evaluate_run`, resume, missing
+sequences, repeats, --workers 2 against --workers 1."""
 import json
+from pathlib import Path
 
 import pytest
 
@@ -8,7 +9,8 @@ from momentba_plugin.cli import main
 from momentba_plugin.errors import ConfigError, DatasetError
 from momentba_plugin.io import load_sequence
 from momentba_plugin.vo.evaluation import evaluate_run
-from momentba_plugin.vo.experiment import load_experiment, markdown_table
+from momentba_plugin.evaluation.experiment import load_experiment, plan_jobs
+from momentba_plugin.evaluation.jobs import is_finished
 
 SEQ = "synthetic:hospital:15:0"
 EXPERIMENT = f"""
@@ -59,14 +61,34 @@ def test_relative_paths_are_taken_from_the_experiment_folder(tmp_path):
     assert exp.vo_config.frontend.num_features == 77
 
 
-def test_missing_sequence_is_a_dataset_error_before_any_run(tmp_path, capsys):
-    path = _write(tmp_path, f"sequences: [{{path: '{SEQ}'}}, {{path: nowhere}}]\n")
+def test_missing_sequence_is_listed_and_skipped(tmp_path, capsys, caplog):
+    path = _write(tmp_path, f"sequences: [{{path: '{SEQ}'}}, {{path: nowhere, name: gone}}]\n"
+                            "vo_config: {frontend: {num_features: 120}}\ncovariances: [constant]\nmax_frames: 8\n")
+    assert main(["eval", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 0
+    captured = capsys.readouterr()
+    assert "'gone' not found at " + str(tmp_path / "nowhere") in caplog.text
+    data = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert data["skipped_sequences"] == [{"name": "gone", "path": str(tmp_path / "nowhere")}]
+    assert [r["sequence"] for r in data["rows"]] == [SEQ]
+    assert "skipped: gone (" in captured.out and not (tmp_path / "o" / "gone").exists()
+
+
+def test_only_missing_sequences_is_a_dataset_error_before_any_run(tmp_path, capsys):
+    path = _write(tmp_path, "sequences: [{path: nowhere}, {path: nor_here}]\n")
     rc = main(["eval", str(path), "--out", str(tmp_path / "o"), "--quiet"])
-    assert rc == 2 and "error" in capsys.readouterr().err
+    assert rc == 2 and "none of the 2 sequences exists" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
     with pytest.raises(DatasetError):
-        from momentba_plugin.vo.experiment import run_experiment
+        from momentba_plugin.evaluation.pipeline import run_experiment
         run_experiment(load_experiment(path), tmp_path / "o", quiet=True)
+
+
+def test_malformed_sequence_is_a_dataset_error_before_any_run(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    path = _write(tmp_path, f"sequences: [{{path: '{SEQ}'}}, {{path: empty}}]\n")
+    rc = main(["eval", str(path), "--out", str(tmp_path / "o"), "--quiet"])
+    assert rc == 2 and "empty" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +109,8 @@ def test_two_jobs_results_equal_evaluate_run_on_the_run_folders(two_jobs, capsys
     seq = load_sequence(SEQ)
     for r in rows:
         run_dir = out / "tiny_hospital" / f"ncc_{r['covariance']}"
-        assert r["run_dir"] == str(run_dir) and r["status"] == "finished"
+        assert r["run_dir"] == str(run_dir) and r["status"] == "finished" and r["valid"]
+        assert (r["sequence"], r["sequence_name"], r["method"]) == (SEQ, "tiny hospital", f"ncc {r['covariance']}")
         run = json.loads((run_dir / "run.json").read_text())
         assert run["settings"]["config"]["frontend"]["covariance"] == r["covariance"]
         assert run["settings"]["config"]["frontend"]["num_features"] == 120
@@ -95,11 +118,13 @@ def test_two_jobs_results_equal_evaluate_run_on_the_run_folders(two_jobs, capsys
         assert reference["r_rel"] is not None
         for key in SCORES:
             assert r[key] == pytest.approx(reference[key], rel=1e-12), key
-    (change,) = data["anisotropic_vs_constant"]
+    change = next(c for c in data["changes"] if c["statistic"] == "r_rel")
     assert change["change"] == pytest.approx((rows[1]["r_rel"] - rows[0]["r_rel"]) / rows[0]["r_rel"])
     md = (out / "results.md").read_text()
-    assert "| tiny hospital |" in md and "ncc constant" in md and "ncc anisotropic" in md
-    assert f"{rows[0]['r_rel']:.4f} / {rows[0]['t_rel']:.5f}" in md
+    assert "| Method | tiny hospital t_rel | tiny hospital r_rel | Avg t_rel | Avg r_rel |" in md
+    assert "| ncc constant |" in md and "| ncc anisotropic |" in md
+    for name in ("results.csv", "results.tex", "results_tables.tex"):
+        assert (out / name).is_file(), name
 
 
 def test_resume_skips_finished_runs_and_force_reruns(two_jobs, capsys):
@@ -123,8 +148,6 @@ def test_resume_skips_finished_runs_and_force_reruns(two_jobs, capsys):
 def test_changed_vo_settings_are_not_reused(two_jobs, tmp_path):
     path, out = two_jobs
     changed = _write(tmp_path, path.read_text().replace("num_features: 120", "num_features: 110"))
-    from momentba_plugin.vo.experiment import is_finished, plan_jobs
-
     assert all(is_finished(j) for j in plan_jobs(load_experiment(path), out))
     assert not any(is_finished(j) for j in plan_jobs(load_experiment(changed), out))
 
@@ -140,43 +163,7 @@ def test_two_workers_give_the_numbers_of_one(two_jobs, tmp_path):
             assert b[key] == pytest.approx(a[key], rel=1e-9, abs=1e-12), key
 
 
-def test_table_layout_and_missing_scores():
-    rows = [{"sequence": "A", "frontend": "ncc", "covariance": "constant", "frames_tracked": 10,
-             "frames_total": 12, "r_rel": 0.2, "t_rel": 0.01, "delta": 1},
-            {"sequence": "A", "frontend": "ncc", "covariance": "anisotropic", "frames_tracked": 12,
-             "frames_total": 12, "r_rel": 0.15, "t_rel": 0.008, "delta": 1},
-            {"sequence": "B", "frontend": "ncc", "covariance": "constant", "frames_tracked": 0,
-             "frames_total": 9, "r_rel": None, "t_rel": None, "delta": 1}]
-    lines = markdown_table(rows).splitlines()
-    assert lines[0] == "| sequence | ncc constant | ncc anisotropic |"
-    assert lines[2] == "| A | 0.2000 / 0.01000 (10/12) | 0.1500 / 0.00800 (12/12) |"
-    assert lines[3] == "| B | – / – (0/9) | – |"
-    assert lines[-1] == "r_rel anisotropic vs constant: A ncc -25.0 %"
-
-
-def test_suite_means_compare_modes_on_common_sequences():
-    from momentba_plugin.vo.experiment import suite_means
-
-    def row(seq, cov, r_rel, t_rel=0.01, tracked=10):
-        return {"sequence": seq, "frontend": "ncc", "covariance": cov, "frames_tracked": tracked,
-                "frames_total": 10, "r_rel": r_rel, "t_rel": t_rel, "delta": 1}
-
-    rows = [row("A", "constant", 0.2), row("A", "anisotropic", 0.1, 0.02),
-            row("B", "constant", 0.4), row("B", "anisotropic", 0.2, 0.04, 8),
-            row("C", "constant", 1.0), row("C", "anisotropic", None, None, 0)]  # C: not scored by every mode
-    means = {m["covariance"]: m for m in suite_means(rows)}
-    assert means["constant"]["sequences"] == 2 and means["constant"]["r_rel"] == pytest.approx(0.3)
-    assert means["anisotropic"]["r_rel"] == pytest.approx(0.15)
-    assert means["anisotropic"]["t_rel"] == pytest.approx(0.03)
-    assert (means["anisotropic"]["frames_tracked"], means["anisotropic"]["frames_total"]) == (18, 20)
-    assert means["anisotropic vs constant"]["r_rel"] == pytest.approx(-0.5)
-    assert "| ncc | anisotropic vs constant | 2 | -50.0 % | | |" in markdown_table(rows).splitlines()
-    assert suite_means(rows[:2]) == []  # one sequence: no means
-
-
 def test_orb_runs_once_per_sequence(tmp_path):
-    from momentba_plugin.vo.experiment import plan_jobs
-
     exp = load_experiment(_write(tmp_path, "sequences: [{path: 'synthetic:room:5'}]\nfrontends: [ncc, orb]\n"))
     jobs = plan_jobs(exp, tmp_path / "o")
     assert [(j.frontend, j.covariance) for j in jobs] == [("ncc", "constant"), ("ncc", "anisotropic"), ("orb", "octave")]
@@ -195,3 +182,43 @@ def test_shipped_experiments_load(shared_data):
     clips = load_experiment(configs / "shared_clips.yaml")
     for spec, folder in zip(clips.sequences, ("kitti_odometry", "tartanair_hospital_P000", "euroc_V1_01_micro")):
         assert spec.path == str(shared_data(folder))
+
+
+def test_repeats_plan_seeds_and_folders(tmp_path):
+    exp = load_experiment(_write(tmp_path, "sequences: [{path: 'synthetic:room:5', name: R}]\nrepeats: 3\n"
+                                           "frontends: [ncc, orb]\ncovariances: [anisotropic]\n"
+                                           "references: [opencv]\nvo_config: {initializer: {ransac_seed: 7}}\n"))
+    jobs = plan_jobs(exp, tmp_path / "o")
+    assert [(j.method, j.repeat, j.seed, j.config.initializer.ransac_seed) for j in jobs] == [
+        ("ncc anisotropic", 0, 7, 7), ("ncc anisotropic", 1, 8, 8), ("ncc anisotropic", 2, 9, 9),
+        ("orb", 0, 7, 7), ("orb", 1, 8, 8), ("orb", 2, 9, 9), ("OpenCV two-view", 0, 7, 7)]
+    assert [Path(j.run_dir).name for j in jobs[:3]] == ["ncc_anisotropic", "ncc_anisotropic_r1", "ncc_anisotropic_r2"]
+    # only the seed differs between repeats
+    a, b = jobs[0].config.to_dict(), jobs[1].config.to_dict()
+    a["initializer"].pop("ransac_seed"), b["initializer"].pop("ransac_seed")
+    assert a == b
+
+
+def test_dry_run_prints_the_matrix_and_runs_nothing(tmp_path, capsys):
+    path = _write(tmp_path, f"sequences: [{{path: '{SEQ}', name: S}}, {{path: absent, name: A}}]\nrepeats: 2\n")
+    assert main(["eval", str(path), "--out", str(tmp_path / "o"), "--dry-run", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("| S | ncc ") == 4 and out.count("| run |") == 4
+    assert out.count("skip: sequence missing") == 4 and "8 jobs over 2 sequences (1 missing); 4 to run." in out
+    assert not (tmp_path / "o").exists()
+
+
+def test_repeats_are_run_scored_and_summarised(tmp_path):
+    path = _write(tmp_path, EXPERIMENT.replace("covariances: [constant, anisotropic]", "covariances: [anisotropic]")
+                  + "repeats: 2\n")
+    out = tmp_path / "o"
+    assert main(["eval", str(path), "--out", str(out), "--quiet"]) == 0
+    data = json.loads((out / "results.json").read_text())
+    assert [(r["repeat"], r["seed"]) for r in data["rows"]] == [(0, 0), (1, 1)]
+    for r in data["rows"]:
+        run = json.loads((Path(r["run_dir"]) / "run.json").read_text())
+        assert run["settings"]["config"]["initializer"]["ransac_seed"] == r["seed"] == run["settings"]["seed"]
+    (cell,) = data["cells"]
+    values = [r["r_rel"] for r in data["rows"]]
+    assert cell["runs"] == 2 and cell["mean"]["r_rel"] == pytest.approx(sum(values) / 2)
+    assert cell["std"]["r_rel"] == pytest.approx(abs(values[0] - values[1]) / 2 ** 0.5)

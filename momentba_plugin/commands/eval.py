@@ -1,38 +1,70 @@
-"""`momentba eval CONFIG --out DIR [--workers N] [--force]`: run an experiment and print its RPE table.
+"""`momentba eval CONFIG --out DIR [--workers N | --backend pool|ray [--address A]] [--root DIR]
+[--repeats N] [--dry-run] [--force]`: run an experiment and write its tables.
 
-CONFIG is an experiment YAML (relative paths are taken from its folder; unknown keys are an error)::
-
-    sequences:                                  # path: dataset folder or synthetic:SCENE:frames:seed
-      - {path: ../../../shared/data/kitti_odometry, name: KITTI S1}
-      - {path: "synthetic:hospital:60:0"}
-    frontends: [ncc, learned]                   # orb runs once per sequence ("octave" weights)
-    covariances: [constant, anisotropic]
-    vo_config: default.yaml                     # optional VO config (file or mapping) for every run
-    max_frames: null                            # optional: at most N frames per sequence
-    delta: 1                                    # RPE frame distance
-
-Writes DIR/<sequence>/<frontend>_<covariance>/ (trajectory.txt, keyframes.txt, run.json, as
-`momentba run`), DIR/results.json and DIR/results.md, and prints the table: a row per sequence,
-a column per front-end and covariance mode, cells r_rel deg/frame / t_rel m/frame (frames
-tracked), then the r_rel change anisotropic vs constant. A finished run folder (same settings)
-is scored without re-running unless --force. Examples: eval/experiments/example.yaml,
-eval/experiments/shared_clips.yaml. See `momentba_plugin.vo.experiment`.
+CONFIG is an experiment YAML (see `momentba_plugin.evaluation.experiment`; presets in
+eval/experiments/: euroc.yaml, tartanair_hard.yaml, kitti.yaml, kitti_ablation.yaml, whose dataset
+root comes from an environment variable or --root). A sequence that is not under the root is listed
+and skipped. Writes DIR/<sequence>/<frontend>_<covariance>[_r<k>]/ (as `momentba run`),
+DIR/results.{md,tex,csv,json}, results_tables.tex and report.html, and prints the Markdown tables:
+methods as rows, each sequence's t_rel (m/frame) and r_rel (deg/frame) as columns, then Avg; the
+frames tracked; the anisotropic-vs-constant change with its paired bootstrap interval. A finished
+run folder (same settings) is reused unless --force. Exit status 130 when a run was interrupted.
 """
 from __future__ import annotations
+
+from pathlib import Path
 
 
 def add_arguments(parser):
     parser.add_argument("config", metavar="CONFIG", help="experiment YAML (see eval/experiments/example.yaml)")
     parser.add_argument("--out", required=True, help="output folder (created)")
-    parser.add_argument("--workers", type=int, default=1,
-                        help="run independent jobs in N processes (default 1: sequential)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="pool: run jobs in N processes (default 1: in this process); "
+                             "ray: CPUs of the local Ray (default: all)")
+    parser.add_argument("--backend", choices=("pool", "ray"), default="pool",
+                        help="where jobs run: a local process pool (default) or Ray (extra [distributed])")
+    parser.add_argument("--address", default=None,
+                        help="ray: address of an existing cluster (HOST:6379 or auto; default: start a local one)")
+    parser.add_argument("--root", default=None, help="dataset root the sequence paths are taken from "
+                                                     "(overrides the file's 'root' and its environment variable)")
+    parser.add_argument("--repeats", type=int, default=None, help="runs per cell (overrides the file's 'repeats')")
+    parser.add_argument("--rotation-unit", choices=("deg", "rad"), default=None,
+                        help="r_rel in deg/frame (default, the paper's) or rad/frame")
+    parser.add_argument("--dry-run", action="store_true", help="print the job matrix and exit")
     parser.add_argument("--force", action="store_true", help="re-run finished run folders too")
 
 
-def run(args) -> int:
-    from momentba_plugin.vo.experiment import load_experiment, run_experiment, write_results
+def _write_report(out: Path, rows: list, tables: dict):
+    """OUT/report.html through evaluation.report (None while that module is not in the tree)."""
+    report = Path(__file__).resolve().parents[1] / "evaluation" / "report.py"
+    if not report.is_file():
+        return None
+    from momentba_plugin.evaluation.report import write_report
 
-    exp = load_experiment(args.config)
-    rows = run_experiment(exp, args.out, workers=args.workers, force=args.force, quiet=args.quiet)
-    print(write_results(rows, args.out, source=str(args.config)))
+    return write_report(out, rows, tables)
+
+
+def run(args) -> int:
+    from momentba_plugin.errors import ConfigError
+    from momentba_plugin.evaluation.experiment import load_experiment
+    from momentba_plugin.evaluation.pipeline import job_matrix, run_experiment
+    from momentba_plugin.evaluation.results import markdown_document, write_results
+
+    exp = load_experiment(args.config, root=args.root)
+    if args.repeats is not None:
+        if args.repeats < 1:
+            raise ConfigError(f"--repeats: expected an integer >= 1, got {args.repeats}")
+        exp.repeats = args.repeats
+    if args.rotation_unit:
+        exp.rotation_unit = args.rotation_unit
+    if args.dry_run:
+        print(job_matrix(exp, args.out))
+        return 0
+    rows = run_experiment(exp, args.out, backend=args.backend, workers=args.workers, address=args.address,
+                          force=args.force, quiet=args.quiet)
+    rows, tables = write_results(rows, exp, args.out)
+    report = _write_report(Path(args.out), rows, tables)
+    print(markdown_document(tables))
+    if report is not None:
+        print(f"\nreport: {report}")
     return 0 if all(r["status"] == "finished" for r in rows) else 130
