@@ -197,24 +197,51 @@ def test_ambiguous_agrees_with_the_second_peak_margin(plateaus):
         np.testing.assert_array_equal(ambiguous(t, v, margin), expected)
 
 
-def test_ratio_test_removes_wrong_tracks_on_a_synthetic_pair():
-    """Two frames of a synthetic scene with repetitive and weak texture (truth from depth + poses):
-    the ratio test (learned default) raises the fraction of valid tracks within 3 px and keeps most
-    of the correct ones."""
+#: (scene, seed) of the ratio test's synthetic pairs (frames 0 -> 2, aggressive motion, 320x240): six
+#: scenes with repetitive and weak texture, two seeds each
+RATIO_TEST_PAIRS = [(scene, seed) for scene in ("hospital", "office", "warehouse", "room", "corridor", "boxes")
+                    for seed in (7, 11)]
+
+
+def test_ratio_test_removes_wrong_tracks_on_synthetic_pairs():
+    """Twelve pairs of synthetic scenes with repetitive and weak texture (truth from depth + poses),
+    counts pooled over the pairs: the tracks the ratio test (learned default, 1.5) rejects are wrong
+    (> 3 px from the truth) far more often than the tracks it keeps, the fraction of valid tracks
+    within 3 px rises, and most of the correct tracks are kept.
+
+    Measured on an AVX2 machine: pooled, 19.9 % of the rejected tracks are wrong against 2.5 % of the
+    kept ones (ratio 7.95), precision 0.961 -> 0.975 (+0.014), 93 % of the correct tracks kept; the
+    counts are identical under ONEDNN_MAX_CPU_ISA=SSE41 or AVX2, ATEN_CPU_CAPABILITY=default,
+    MKL_ENABLE_INSTRUCTIONS=SSE4_2 and MOMENTBA_NO_FASTPATH=1. The bounds lie below the 0.5th
+    percentile of a bootstrap over the pairs (ratio 3.9, lift +0.005, kept 0.91), a much larger
+    perturbation than the instruction set: one pair's lift ranges from -0.001 to +0.074, so no single
+    pair is asserted (one pair's +0.02 failed on an AVX2 machine). A ratio test rejecting at random
+    would give a ratio near 1 and no lift."""
     from momentba_plugin.geometry.correspondence import true_correspondences
     from momentba_plugin.synth import render_sequence
-    seq = render_sequence("hospital", 3, seed=7, motion="aggressive", width=320, height=240)
-    fa, fb = seq.render(0), seq.render(2)
     on = SimilarityTracker("learned", num_features=600, threads=1)
     off = SimilarityTracker("learned", num_features=600, threads=1, min_peak_ratio=1.0)
-    kps = on.detect(fa.image)
-    truth, visible = true_correspondences(kps, fa.depth, seq.T_wc[0], seq.T_wc[2], seq.camera, fb.depth)
-    good = {}
-    for name, t in (("on", on), ("off", off)):
-        res = t.track(fa.image, fb.image, kps)
-        ok = res.valid & visible
-        err = np.linalg.norm(res.kps[ok] - truth[ok], axis=1)
-        good[name] = (np.mean(err <= 3.0), int((err <= 3.0).sum()), int(ok.sum()))
-    assert good["off"][2] > good["on"][2]  # it rejects something
-    assert good["on"][0] > good["off"][0] + 0.02, good
-    assert good["on"][1] >= 0.75 * good["off"][1]  # the synthetic sweep: about 79 % of the correct ones kept at ratio 2
+    kept = kept_good = valid_off = good_off = rejected = rejected_wrong = 0
+    for scene, seed in RATIO_TEST_PAIRS:
+        seq = render_sequence(scene, 3, seed=seed, motion="aggressive", width=320, height=240)
+        fa, fb = seq.render(0), seq.render(2)
+        kps = on.detect(fa.image)
+        truth, visible = true_correspondences(kps, fa.depth, seq.T_wc[0], seq.T_wc[2], seq.camera, fb.depth)
+        res_on, res_off = on.track(fa.image, fb.image, kps), off.track(fa.image, fb.image, kps)
+        assert not (res_on.valid & ~res_off.valid).any()  # the ratio test only removes tracks
+        correct_off = np.linalg.norm(res_off.kps - truth, axis=1) <= 3.0
+        correct_on = np.linalg.norm(res_on.kps - truth, axis=1) <= 3.0
+        dropped = res_off.valid & ~res_on.valid & visible
+        kept += int((res_on.valid & visible).sum())
+        kept_good += int((res_on.valid & visible & correct_on).sum())
+        valid_off += int((res_off.valid & visible).sum())
+        good_off += int((res_off.valid & visible & correct_off).sum())
+        rejected += int(dropped.sum())
+        rejected_wrong += int((dropped & ~correct_off).sum())
+    counts = dict(kept=kept, kept_good=kept_good, valid_off=valid_off, good_off=good_off, rejected=rejected,
+                  rejected_wrong=rejected_wrong)
+    assert rejected >= 100, counts  # measured 356: it rejects something on these pairs
+    wrong_rejected, wrong_kept = rejected_wrong / rejected, 1.0 - kept_good / kept
+    assert wrong_rejected > 3.0 * wrong_kept, counts
+    assert kept_good / kept > good_off / valid_off + 0.003, counts
+    assert kept_good >= 0.85 * good_off, counts
