@@ -9,8 +9,11 @@ import pytest
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from benchmarks.ba_problems import make_problem  # noqa: E402
+from benchmarks.ba_problems import make_problem, project  # noqa: E402
 from momentba_plugin.ba import BAGradientWarning, BALayerReport, ba_layer, solve_ba  # noqa: E402
+from momentba_plugin.ba.lm import _State  # noqa: E402
+from momentba_plugin.ba.problem import build_problem  # noqa: E402
+from momentba_plugin.ba.schur import ReducedSystem  # noqa: E402
 from momentba_plugin.errors import SolverError  # noqa: E402
 from momentba_plugin.geometry import lie_torch  # noqa: E402
 
@@ -162,3 +165,116 @@ def test_non_converged_forward_is_reported():
     assert torch.all(uv.grad == 0)
     with pytest.raises(SolverError, match="converge"):
         ba_layer(pb.T_init, pb.points_init, pb.cam_idx, pb.pt_idx, uv, info, pb.K, max_iters=1, strict=True)
+
+
+# ------------------------------------------------------------------ weak points (seen once, no parallax)
+def _window_with_weak_points(seed, one_view=True, far=True):
+    """A 4-camera window (cameras 0, 1 fixed) with 30 ordinary points, plus optionally a point seen by
+    camera 2 only, 6 m in front of it, and a point 1e8 m away (1e-6 deg parallax) seen by cameras 1, 2
+    and 3 at its exact projections. Returns (problem dict, indices of the weak points)."""
+    pb = make_problem(4, 30, seed=seed, rot_noise=0.01, trans_noise=0.02, point_noise=0.05, noise_scale=0.5)
+    rng = np.random.default_rng(seed + 100)
+    T = pb.T_true
+    centres = -np.einsum("mji,mj->mi", T[:, :3, :3], T[:, :3, 3])
+    pts, inits, cams, weak = [], [], [], []
+    if one_view:
+        X = centres[2] + T[2, :3, :3].T @ np.array([0.3, -0.2, 6.0])
+        pts.append(X), inits.append(X + rng.normal(scale=0.05, size=3)), cams.append([2])
+    if far:
+        X = centres[1] + T[1, :3, :3].T @ (np.array([0.1, 0.05, 1.0]) * 1e8)
+        pts.append(X), inits.append(X * 1.01), cams.append([1, 2, 3])
+    n = len(pb.points_true)
+    cam, pt = [pb.cam_idx], [pb.pt_idx]
+    for j, c in enumerate(cams):
+        cam.append(np.array(c)), pt.append(np.full(len(c), n + j))
+        weak.append(n + j)
+    cam, pt = np.concatenate(cam), np.concatenate(pt)
+    points = np.vstack([pb.points_true] + [p[None] for p in pts])
+    m = len(cam) - len(pb.cam_idx)
+    uv_new = project(T, points, cam[-m:], pt[-m:], pb.K)[0] if m else np.zeros((0, 2))
+    if one_view:                                    # the one-view point's pixel is noisy; the far point's exact
+        uv_new[0] += rng.normal(scale=0.5, size=2)
+    cov = np.concatenate([pb.cov, np.repeat(np.diag([0.5, 0.3])[None], m, 0)])
+    w = dict(T0=pb.T_init, P0=np.vstack([pb.points_init] + [p[None] for p in inits]), cam=cam, pt=pt,
+             uv=np.concatenate([pb.uv, uv_new]), info=np.linalg.inv(cov), K=pb.K)
+    return w, weak
+
+
+def _solve_window(w, uv, info, polish=5):
+    """(T_cw, points) of the full solve (float64), then `polish` Newton steps on the gradient (LM
+    accepts a step only when the cost drops, which stops it at about sqrt(eps) from the optimum;
+    the steps here need no cost decrease, so the optimum is reached to rounding)."""
+    r = solve_ba(w["T0"], w["P0"], w["cam"], w["pt"], uv, info, w["K"], fixed=(0, 1), max_iters=500,
+                 ftol=1e-16, xtol=1e-16, gtol=0.0)
+    prob = build_problem(r.T_cw, r.points, w["cam"], w["pt"], uv, info, w["K"], fixed=(0, 1))
+    state = _State(prob, ~r.rejected)
+    T, X = r.T_cw, r.points
+    for _ in range(polish):
+        ne = state.linearize(T, X, "exact")
+        dc, dp = ReducedSystem(ne, 1e-12).solve(-ne.gc, -ne.gp)   # a tiny damping keeps weak points finite
+        T, X = state.apply(T, X, dc, dp)
+    return T, X
+
+
+def _weak_window_check(seed, target, one_view=True, far=True):
+    """(report, implicit directional derivatives (uv, info), central differences (uv, info), the
+    gradient norm on the ordinary observations) of a loss on the free poses and/or the ordinary points."""
+    w, weak = _window_with_weak_points(seed, one_view, far)
+    rng = np.random.default_rng(seed)
+    wT = rng.normal(size=w["T0"].shape) * (target in ("poses", "both"))
+    wT[:2] = 0.0
+    wP = rng.normal(size=w["P0"].shape) * (target in ("points", "both"))
+    wP[weak] = 0.0
+    uv = torch.tensor(w["uv"], requires_grad=True)
+    info = torch.tensor(w["info"], requires_grad=True)
+    report = BALayerReport()
+    T, P = ba_layer(w["T0"], w["P0"], w["cam"], w["pt"], uv, info, w["K"], fixed=(0, 1), report=report, strict=True)
+    g_uv, g_info = (g.numpy() for g in torch.autograd.grad((torch.tensor(wT) * T).sum() + (torch.tensor(wP) * P).sum(),
+                                                             (uv, info)))
+    d_uv = rng.normal(size=w["uv"].shape)
+    L = np.linalg.cholesky(w["info"])
+    A = rng.normal(size=w["info"].shape)
+    d_info = L @ (A + A.transpose(0, 2, 1)) @ L.transpose(0, 2, 1)      # relative: W + h d_info stays SPD
+
+    def loss(s_uv, s_info):
+        T_cw, points = _solve_window(w, w["uv"] + s_uv * d_uv, w["info"] + s_info * d_info)
+        return float((wT * T_cw).sum() + (wP * points).sum())
+
+    h_uv, h_info = 1e-3, 3e-4
+    fd_uv = (loss(h_uv, 0) - loss(-h_uv, 0)) / (2 * h_uv)
+    fd_info = (loss(0, h_info) - loss(0, -h_info)) / (2 * h_info)
+    ordinary = ~np.isin(w["pt"], weak)
+    return (report, weak, (np.sum(g_uv * d_uv), np.sum(g_info * d_info)), (fd_uv, fd_info),
+            np.linalg.norm(g_uv[ordinary]))
+
+
+#: largest relative difference implicit vs central differences measured over seeds 0-7 and the six
+#: windows of `test_weak_points_are_held_and_the_rest_is_exact`: 8.4e-6 (uv), 2.8e-6 (info)
+WEAK_FD_RTOL = 1e-4
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+@pytest.mark.parametrize("one_view, far", [(True, False), (False, True), (True, True)])
+@pytest.mark.parametrize("target", ["poses", "points"])
+def test_weak_points_are_held_and_the_rest_is_exact(seed, one_view, far, target):
+    """A point seen by one camera and a point at ~1e-7 deg parallax are listed in the report, and the
+    gradient of the free poses / the other points is nonzero and equals central differences of the
+    full solve."""
+    report, weak, ours, fd, g_norm = _weak_window_check(seed, target, one_view, far)
+    assert report.backward_ok and list(report.weak_points) == weak
+    reasons = iter(report.weak_reasons)
+    if one_view:
+        assert next(reasons) == "seen by one camera"
+    if far:
+        assert next(reasons).startswith("parallax") and "over 3 cameras" in report.weak_reasons[-1]
+    assert np.all(report.weak_eig_ratio <= 1e-10)
+    assert g_norm > 1e-3                              # the ordinary observations get a real gradient
+    assert ours[0] == pytest.approx(fd[0], rel=WEAK_FD_RTOL)
+    assert ours[1] == pytest.approx(fd[1], rel=WEAK_FD_RTOL)
+
+
+def test_ordinary_windows_report_no_weak_points():
+    pb = _problem()
+    wT, wP = _weights(pb)
+    _, _, report = _implicit_grads(pb, wT, wP)
+    assert report.backward_ok and report.weak_points.size == 0 and report.weak_reasons == []

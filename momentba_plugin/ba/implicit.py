@@ -6,7 +6,7 @@ the solution the gradient of E in the left-twist chart vanishes, ``grad_X E(X*, 
 
     dL/dtheta = -v^T d(grad_X E)/dtheta,   with   H v = dL/dX*,
 
-H the Hessian of E at X* -- by default the exact one (per-observation 9x9 blocks from torch.func,
+H the Hessian of E at X* (weak points: see below) -- by default the exact one (per-observation 9x9 blocks from torch.func,
 residual curvature and Huber rho'' included); ``hessian="gauss_newton"`` uses the IRLS-weighted
 J^T W J instead, which is exact only at zero residual (about 4% gradient error at typical pixel
 noise on the test problems) -- solved through the same Schur structure as the forward with
@@ -14,6 +14,16 @@ no damping. ``v^T grad_X E`` is linear in v and, since the Jacobian of the resid
 on (uv, info), it is ``sum_i w_i r_i^T W_i (J_i v)``: one scalar on a small torch graph, one
 backward call. A returned pose ``T = exp(delta) T*`` gives ``dL/ddelta`` from ``A = dL/dT T*^T``:
 rho = A[:3, 3], phi = (A21 - A12, A02 - A20, A10 - A01).
+
+Weak points. A point seen by one camera, or whose rays are (numerically) parallel, has a singular
+3x3 block: it can slide along its ray without changing the cost, so H is singular and the IFT does
+not hold for it. Such points (an eigenvalue of the block <= POINT_RTOL x its largest) are found at
+the solution and their weak directions are held fixed: each point block is inverted on its strong
+eigen-directions only (`schur.truncated_point_factors`), which is the exact IFT of the problem with
+those directions frozen. The forward does not move them either (zero or below-rounding curvature), so
+the gradient of every pose and every other point is the exact derivative of the solve (checked
+against central differences through the full solve); a weak point's own output passes gradient along
+its strong directions only. They are listed in `BALayerReport.weak_points` with the reason.
 """
 from __future__ import annotations
 
@@ -27,10 +37,21 @@ import torch
 from momentba_plugin.ba import jacobians as jac
 from momentba_plugin.ba.lm import BAResult, _State, solve_ba
 from momentba_plugin.ba.problem import build_problem
-from momentba_plugin.ba.schur import ReducedSystem, assemble
+from momentba_plugin.ba.schur import ReducedSystem, assemble, truncated_point_factors
 from momentba_plugin.errors import SolverError
 
 log = logging.getLogger(__name__)
+
+
+#: A free point is *weak* when an eigenvalue of its 3x3 Hessian block at the solution is at most
+#: POINT_RTOL times the block's largest (a dimensionless ratio: every coordinate is in metres). Its
+#: weak directions (along the ray for a point seen by one camera or without parallax) are held at the
+#: solution in the implicit system. Why 1e-10: float64 rounding of a block summed over O observations
+#: puts a relative error of about O * 1.1e-16 / ratio on the inverse of the smallest eigenvalue, 1e-5 at
+#: 1e-10 for O = 100; measured (tests/test_ba_implicit.py windows): ordinary points 1e-6 .. 1e-5, far
+#: points whose depth the pixel noise still fixes 2e-8 .. 4e-7, a point seen once 1e-16, a point at
+#: 1e-6 deg parallax 7e-14 -- the threshold lies two decades from both groups.
+POINT_RTOL = 1e-10
 
 
 class BAGradientWarning(UserWarning):
@@ -41,12 +62,20 @@ class BAGradientWarning(UserWarning):
 class BALayerReport:
     """Filled by `ba_layer` (pass one as ``report=``): the forward `BAResult`, and after backward
     whether the gradient is trustworthy (``backward_ok``), the condition estimate of the reduced
-    camera system, and messages about what went wrong."""
+    camera system, and messages about what went wrong.
+
+    ``weak_points`` (K,) point indices left out of the implicit system along their weak directions
+    (see the module docstring), ``weak_reasons`` (K,) why ("seen by one camera" or "parallax X deg
+    over N cameras", the largest angle between its rays), ``weak_eig_ratio`` (K,) the smallest over the
+    largest eigenvalue of the point's Hessian block (<= POINT_RTOL)."""
 
     forward: BAResult | None = None
     backward_ok: bool | None = None
     condition: float | None = None
     messages: list = field(default_factory=list)
+    weak_points: np.ndarray | None = None
+    weak_reasons: list = field(default_factory=list)
+    weak_eig_ratio: np.ndarray | None = None
 
 
 def twist_gradient(grad_T: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -139,8 +168,10 @@ class _ImplicitBA(torch.autograd.Function):
             ne = assemble(state.structure, *_exact_blocks(state, T, X))
         else:
             ne = state.linearize(T, X)
+        M, held, eig = truncated_point_factors(ne.Hpp, spec["point_rtol"])
+        _report_weak_points(spec["report"], state, T, X, held, eig)
         try:
-            system = ReducedSystem(ne, 0.0)
+            system = ReducedSystem(ne, 0.0, point_factors=M)
             cond = system.condition_estimate()
         except np.linalg.LinAlgError:
             system, cond = None, np.inf
@@ -148,10 +179,6 @@ class _ImplicitBA(torch.autograd.Function):
         if system is None or not np.isfinite(cond) or cond > spec["max_condition"]:
             _trouble(spec, f"Hessian at the solution is singular or ill-conditioned (condition {cond:.3g} > "
                            f"{spec['max_condition']:.3g}); is the gauge fixed (two poses for monocular BA)?")
-            return zero
-        if system.singular_points.any():
-            _trouble(spec, f"{int(system.singular_points.sum())} point blocks of the Hessian are singular "
-                           "(points seen once or without parallax)")
             return zero
         vc, vp = system.solve(bc, bp)
         vc_all, vp_all = np.zeros((len(T), 6)), np.zeros((len(X), 3))
@@ -179,6 +206,32 @@ class _ImplicitBA(torch.autograd.Function):
         return (-g_uv).to(uv.dtype), (-g_info).to(info.dtype), None
 
 
+def _report_weak_points(report, state: _State, T, X, held, eig):
+    """Fill report.weak_points / weak_reasons / weak_eig_ratio for the free points with held directions."""
+    weak = np.flatnonzero(held > 0)
+    pts = state.free_pts[weak]
+    report.weak_points = pts
+    report.weak_eig_ratio = eig[weak, 0] / np.maximum(eig[weak, 2], 1e-300)
+    centres = -np.einsum("mji,mj->mi", T[:, :3, :3], T[:, :3, 3])      # camera centres, world frame
+    starts, ends = np.searchsorted(state.pt, pts), np.searchsorted(state.pt, pts, side="right")
+    reasons = []
+    for p, a, b in zip(pts, starts, ends):      # a loop over the weak points only (state.pt is sorted)
+        cams = np.unique(state.cam[a:b])
+        if cams.size == 1:
+            reasons.append("seen by one camera")
+            continue
+        rays = X[p] - centres[cams]
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        chord = np.linalg.norm(rays[:, None] - rays[None], axis=2).max()    # 2 sin(angle / 2), exact near 0
+        parallax = np.degrees(2.0 * np.arcsin(min(chord / 2.0, 1.0)))
+        reasons.append(f"parallax {parallax:.3g} deg over {cams.size} cameras")
+    report.weak_reasons = reasons
+    if pts.size:
+        report.messages.append(f"{pts.size} weak points (ill-determined directions held at the solution): "
+                               + ", ".join(f"{p} ({r})" for p, r in list(zip(pts.tolist(), reasons))[:10])
+                               + (" ..." if pts.size > 10 else ""))
+
+
 def _residuals(state: _State, T, X) -> np.ndarray:
     """Unwhitened residuals r = uv - pi (O, 2) of the active observations."""
     fx, fy, cx, cy = state.prob.K
@@ -200,14 +253,17 @@ def _trouble(spec, message: str, forward: bool = False):
 
 def ba_layer(T_cw, points, cam_idx, pt_idx, uv, info, K, *, fixed=(0, 1), fixed_points=None, huber=5.991,
              max_iters=100, reject_outliers=False, hessian="exact", strict=False, report=None,
-             max_condition=1e12, refuse_nonconverged=True, ftol=1e-12):
+             max_condition=1e12, refuse_nonconverged=True, ftol=1e-12, point_rtol=POINT_RTOL):
     """BA on torch tensors; returns (T_cw (M, 4, 4), points (P, 3)) differentiable in ``uv`` (O, 2)
     and ``info`` (O, 2, 2) by implicit differentiation (see the module docstring).
 
     The start ``T_cw``/``points`` is not differentiated (the optimum does not depend on it). ``fixed``
-    defaults to two poses: monocular BA has a 7-dof gauge. Problems (non-converged forward, singular or
-    ill-conditioned Hessian, non-finite values) raise SolverError when ``strict``, else warn
-    (`BAGradientWarning`), give zero gradients and are recorded in ``report`` (a `BALayerReport`).
+    defaults to two poses: monocular BA has a 7-dof gauge. Weak points (seen once, no parallax: an
+    eigenvalue of their Hessian block <= ``point_rtol`` x the largest) are held along their weak
+    directions and listed in ``report.weak_points``; the gradient of the rest stays exact. Problems
+    (non-converged forward, singular or ill-conditioned reduced camera system, non-finite values)
+    raise SolverError when ``strict``, else warn (`BAGradientWarning`), give zero gradients and are
+    recorded in ``report`` (a `BALayerReport`).
     ``hessian``: "exact" (default) or "gauss_newton" (IRLS-weighted J^T W J, exact at zero residual).
     """
     if hessian not in ("gauss_newton", "exact"):
@@ -220,7 +276,7 @@ def ba_layer(T_cw, points, cam_idx, pt_idx, uv, info, K, *, fixed=(0, 1), fixed_
                              fixed_points=fixed_points, huber=huber, max_iters=max_iters,
                              reject_outliers=reject_outliers, invalid_info="raise", ftol=ftol),
                 hessian=hessian, strict=strict, report=report if report is not None else BALayerReport(),
-                max_condition=max_condition, refuse_nonconverged=refuse_nonconverged)
+                max_condition=max_condition, refuse_nonconverged=refuse_nonconverged, point_rtol=point_rtol)
     return _ImplicitBA.apply(uv, info, spec)
 
 

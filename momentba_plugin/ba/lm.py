@@ -229,11 +229,12 @@ def pose_covariances(state: _State, T, X) -> np.ndarray:
 
 def solve_ba(T_cw, points, cam_idx, pt_idx, uv, info, K, *, fixed=(0,), fixed_points=None, huber=5.991,
              max_iters=50, reject_outliers=False, compute_covariance=False, invalid_info="raise",
-             ftol=1e-6, xtol=1e-12, lambda_init=1e-5, robust_hessian="exact") -> BAResult:
+             ftol=1e-6, xtol=1e-12, gtol=1e-10, lambda_init=1e-5, robust_hessian="exact") -> BAResult:
     """Bundle adjustment of poses ``T_cw`` (M, 4, 4) and world points (P, 3), float64.
 
     Stops when an accepted step lowers the cost by less than ``ftol`` (relative; 1e-6 as Ceres'
-    function tolerance), the step is below ``xtol``, or after ``max_iters`` iterations.
+    function tolerance), the step is below ``xtol``, the largest gradient entry is below ``gtol``
+    times the cost, or after ``max_iters`` iterations.
 
     Observations: ``cam_idx``/``pt_idx`` (O,), undistorted pixels ``uv`` (O, 2), information
     ``info`` (O, 2, 2) = Sigma^-1 (px^-2); ``K`` = (fx, fy, cx, cy). ``fixed`` pose indices (gauge;
@@ -248,7 +249,7 @@ def solve_ba(T_cw, points, cam_idx, pt_idx, uv, info, K, *, fixed=(0,), fixed_po
                          huber=huber, invalid_info=invalid_info)
     if robust_hessian not in ("exact", "irls"):
         raise SolverError(f"robust_hessian: expected 'exact' or 'irls', got {robust_hessian!r}")
-    cfg = LMSettings(max_iters=int(max_iters), ftol=ftol, xtol=xtol, lambda_init=lambda_init,
+    cfg = LMSettings(max_iters=int(max_iters), ftol=ftol, xtol=xtol, gtol=gtol, lambda_init=lambda_init,
                      robust_hessian=robust_hessian)
     notes = []
     if prob.behind.any():

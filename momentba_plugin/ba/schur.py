@@ -224,23 +224,45 @@ def damping_diagonals(ne: NormalEquations):
     return Dc, Dp
 
 
+def truncated_point_factors(Hpp: np.ndarray, rtol: float):
+    """Factors ``M`` (P, 3, 3) with ``M^T M = Q_s Lambda_s^-1 Q_s^T``, the inverse of each 3x3 point
+    block restricted to its strong eigen-directions (eigenvalue > rtol * largest eigenvalue); the
+    other directions are held fixed (their rows of M are zero). Also the number of held directions
+    (P,) and the eigenvalues (P, 3), ascending. Solving with M in place of the Cholesky factor is
+    Gauss-Newton on the subspace ``dp in span(Q_s)``, the exact solution of that restricted system."""
+    w, Q = np.linalg.eigh(Hpp)
+    top = w[:, -1:]
+    strong = (w > rtol * top) & (top > 0)
+    scale = np.where(strong, 1.0 / np.sqrt(np.where(strong, w, 1.0)), 0.0)
+    M = np.swapaxes(Q, 1, 2) * scale[:, :, None]          # rows: scaled eigenvectors
+    return M, 3 - strong.sum(1), w
+
+
 class ReducedSystem:
     """The Schur-reduced camera system of ``H + lam D`` (lam = 0: plain Gauss-Newton), factorised.
 
     Raises ``np.linalg.LinAlgError`` when S is not positive definite. ``singular_points`` (P,) marks
     point blocks that were not positive definite (their update is held at zero).
+    ``point_factors``: optional (P, 3, 3) factors M with ``M^T M`` in place of each Hpp^-1 (e.g.
+    `truncated_point_factors`); lam must then be 0 and no point block counts as singular.
     """
 
-    def __init__(self, ne: NormalEquations, lam: float = 0.0):
+    def __init__(self, ne: NormalEquations, lam: float = 0.0, point_factors: np.ndarray | None = None):
         s = ne.structure
         F, P = s.n_cam, s.n_pt
         Hpp, Hcc = ne.Hpp.copy(), ne.Hcc.copy()
         if lam > 0:
+            if point_factors is not None:
+                raise ValueError("point_factors are for the undamped system (lam = 0)")
             Dc, Dp = damping_diagonals(ne)
             idx3, idx6 = np.arange(3), np.arange(6)
             Hpp[:, idx3, idx3] += lam * Dp
             Hcc[:, idx6, idx6] += lam * Dc
-        self.Linv, ok = cholesky3_inverse(Hpp)
+        if point_factors is None:
+            self.Linv, ok = cholesky3_inverse(Hpp)
+            triangular = True
+        else:
+            self.Linv, ok, triangular = point_factors, np.ones(P, dtype=bool), False
         self.singular_points = ~ok
         self.F, self.P = F, P
         self.blocks = []
@@ -250,10 +272,13 @@ class ReducedSystem:
         Lb = np.ascontiguousarray(self.Linv[s.fp[s.cross]].transpose(1, 2, 0))  # (3, 3, B): Lb[b, m]
         Hcp = ne.Hcp
         # G^T blocks L^-1 Hcp^T, (3, 6, B); L^-1 is lower triangular, so row i sums over k <= i only
-        Gt_obs = np.empty((3,) + Hcp.shape[:1] + Hcp.shape[2:])
-        Gt_obs[0] = Lb[0, 0] * Hcp[:, 0]
-        Gt_obs[1] = Lb[1, 0] * Hcp[:, 0] + Lb[1, 1] * Hcp[:, 1]
-        Gt_obs[2] = Lb[2, 0] * Hcp[:, 0] + Lb[2, 1] * Hcp[:, 1] + Lb[2, 2] * Hcp[:, 2]
+        if triangular:
+            Gt_obs = np.empty((3,) + Hcp.shape[:1] + Hcp.shape[2:])
+            Gt_obs[0] = Lb[0, 0] * Hcp[:, 0]
+            Gt_obs[1] = Lb[1, 0] * Hcp[:, 0] + Lb[1, 1] * Hcp[:, 1]
+            Gt_obs[2] = Lb[2, 0] * Hcp[:, 0] + Lb[2, 1] * Hcp[:, 1] + Lb[2, 2] * Hcp[:, 2]
+        else:
+            Gt_obs = np.einsum("ikb,jkb->ijb", Lb, Hcp)
         S = np.zeros((6 * F, 6 * F))
         for ch in s.chunks:              # S -= G G^T, one BLAS product per chunk (camera band)
             Gc = np.zeros(18 * len(ch.points) * ch.n_cams)
