@@ -19,6 +19,7 @@ COMMANDS = [
     ("rpe", "relative pose error (and ATE) between two trajectory files, evo-compatible"),
     ("eval", "run an experiment config and print the RPE tables"),
     ("covstats", "covariance statistics (trace, anisotropy, entropy) per texture class"),
+    ("viz", "figures: `viz covariances SEQUENCE --frame K` draws the covariance ellipses on a frame"),
     ("calibrate", "fit the softmax temperature tau on sequences with ground truth"),
     ("train", "train the learned tracker (descriptors, BA fine-tuning)"),
 ]

@@ -38,10 +38,10 @@ from __future__ import annotations
 
 import logging
 
-log = logging.getLogger(__name__)
+# re-exported: eval/covariance_quality.py and the tests import track_samples from here
+from momentba_plugin.evaluation.tracker_samples import LABEL_RADIUS, patch_label, track_samples  # noqa: F401
 
-#: NCC patch half-size of the texture label of a keypoint (as `momentba covstats`)
-LABEL_RADIUS = 4
+log = logging.getLogger(__name__)
 
 
 def add_arguments(parser):
@@ -64,31 +64,6 @@ def add_arguments(parser):
     parser.add_argument("--out", default="tau.yaml", help="VO config YAML to write (default tau.yaml)")
 
 
-def track_samples(tracker, image_a, image_b, kps, truth, *, predicted=None, labels=None, source=""):
-    """Samples of the tracker's tracks of kps (N, 2) px from image_a into image_b with true positions
-    truth (N, 2) px in image_b: its final response maps (re-correlated at the map origins it used, so
-    the valid cells are known), truth in map cells, and meta: tracker_valid (N,) bool, in_window (N,)
-    bool (truth inside the search window), label (N,) int8 (-1 without labels), source (N,) str,
-    tracker_mu (N, 2) the tracker's own match in map cells (for learned: after its sub-pixel
-    refinement, which the map's own peak does not show; `calibration.sample_peaks` uses it)."""
-    import numpy as np
-
-    from momentba_plugin.covariance.calibration import Samples
-
-    res = tracker.track(image_a, image_b, kps, predicted)
-    R = tracker.options.search_radius
-    a, b = tracker.prepare(image_a), tracker.prepare(image_b)
-    response, valid = tracker.backend.responses(a.features, b.features, 0, kps, res.origin, R)
-    truth_cells = np.asarray(truth, dtype=np.float64) - res.origin + R
-    n = len(kps)
-    meta = {"tracker_valid": res.valid.copy(),
-            "in_window": (np.abs(truth_cells - R) <= R).all(1),
-            "label": np.full(n, -1, np.int8) if labels is None else np.asarray(labels, np.int8),
-            "source": np.full(n, source),
-            "tracker_mu": np.asarray(res.kps, np.float64) - res.origin + R}
-    return Samples(response, valid, truth_cells, meta)
-
-
 def sequence_samples(sequence, tracker, *, max_frames: int, start: int = 0, stride: int = 1, progress=False):
     """`track_samples` of frame pairs (i, i+1) of a sequence with depth and ground-truth poses
     (DatasetError otherwise), for i = start, start + stride, ... within the max_frames frames from
@@ -96,7 +71,6 @@ def sequence_samples(sequence, tracker, *, max_frames: int, start: int = 0, stri
     import numpy as np
     from tqdm import tqdm
 
-    from momentba_plugin.commands.covstats import patch_label
     from momentba_plugin.covariance.calibration import Samples
     from momentba_plugin.errors import ConfigError, DatasetError
     from momentba_plugin.geometry.correspondence import true_correspondences

@@ -1,8 +1,11 @@
 """`momentba run SEQUENCE --out DIR`: the monocular VO over a sequence.
 
 Writes DIR/trajectory.txt (TUM, T_wc, one line per tracked frame, flushed as it goes),
-DIR/keyframes.txt and DIR/run.json (see `momentba_plugin.vo.runner`). Exit status 0 when the
-sequence was processed, 130 when interrupted (the outputs then hold the frames done).
+DIR/keyframes.txt and DIR/run.json (see `momentba_plugin.vo.runner`). On a sequence with ground
+truth it then prints the RPE summary (t_rel m/frame, r_rel deg/frame, delta 1, Sim(3)-aligned as the
+paper's tables; ATE m; frames tracked) and draws DIR/trajectory.png (ground truth and the run,
+Sim(3)-aligned, top view). Exit status 0 when the sequence was processed, 130 when interrupted (the
+outputs then hold the frames done).
 """
 from __future__ import annotations
 
@@ -45,4 +48,27 @@ def run(args) -> int:
                            settings=settings)
     if not args.quiet:
         _print_summary(summary)
+    if sequence.groundtruth is not None and sequence.groundtruth_valid.any():
+        _accuracy(sequence, args.out, f"{config.frontend.kind} {config.frontend.covariance}", args.quiet)
     return 0 if summary["status"] == "finished" else 130
+
+
+def _accuracy(sequence, out, label: str, quiet: bool) -> None:
+    """Print the RPE summary of the run in `out` against the sequence's ground truth and write
+    out/trajectory.png."""
+    from pathlib import Path
+
+    from momentba_plugin.evaluation.figures import trajectory_figure
+    from momentba_plugin.vo.evaluation import evaluate_run
+
+    r = evaluate_run(sequence, out)
+    path = trajectory_figure(sequence, [(label, out)], Path(out) / "trajectory.png")
+    if quiet:
+        return
+    tracked = f"{r['frames_tracked']}/{r['frames_total']} frames tracked"
+    if r["t_rel"] is None:
+        print(f"RPE: too few tracked frames with ground truth ({tracked})")
+    else:
+        print(f"RPE (delta 1 frame, Sim(3)-aligned): t_rel {r['t_rel']:.4g} m/frame, r_rel {r['r_rel']:.4g} deg/frame, "
+              f"ATE {r['ate']:.4g} m; {tracked}")
+    print(f"wrote {path}")
