@@ -42,6 +42,7 @@ def test_short_run_tracks_every_frame_with_small_error():
     assert r["r_rel"]["mean"] < 0.1 < rot_per_frame
     assert ate(seq.groundtruth[idx], T)["rmse"] < 0.01 * path_length(world.T_wc)
     assert len(vo.maps) == 1 and vo.counters["keyframes"] >= 5
+    assert "losses" not in vo.counters and "relocalisation_attempts" not in vo.counters  # never lost
 
 
 def test_anisotropic_information_beats_constant_weights():
@@ -61,35 +62,65 @@ def test_anisotropic_information_beats_constant_weights():
         assert errs["anisotropic"] < 0.9 * errs["constant"], errs
 
 
-def _run_with_blank_frames():
-    world = GeometricWorld(110, seed=0)
-    world.blank = {60, 61, 62}
-    seq, vo = run_vo(world)
+def _run_with_blank_frames(seed=0, blank=range(60, 63), cfg=CFG, frames=110):
+    world = GeometricWorld(frames, seed=seed)
+    world.blank = set(blank)
+    seq, vo = run_vo(world, cfg=cfg)
     return world, seq, vo
 
 
-def test_blank_frames_are_lost_then_the_trajectory_continues():
+def _scale_ratio(seq, T, idx, first_lost, first_after):
+    """Sim(3) scale of the part after the gap over the part before it (1: the same scale)."""
+    scales = [align_trajectory(seq.groundtruth[idx[part]], T[part], "sim3")[3]
+              for part in (idx < first_lost, idx >= first_after)]
+    return scales[1] / scales[0]
+
+
+def test_blank_frames_are_lost_then_relocalised_in_the_same_map():
     world, seq, vo = _run_with_blank_frames()
     _, T, idx = vo.trajectory
     assert set(range(110)) - set(idx.tolist()) == {60, 61, 62}
-    assert len(vo.maps) == 2 and vo.counters["losses"] == 1
+    assert len(vo.maps) == 1 and vo.counters["losses"] == 1 and vo.counters["relocalisations"] == 1
+    assert vo.relocalised_frames == [63] and vo.counters["relocalisation_attempts"] == 4  # 60, 61, 62 fail
+    assert "new_maps" not in vo.counters
     assert ate(seq.groundtruth[idx], T)["rmse"] < 0.02 * path_length(world.T_wc)
 
 
-@pytest.mark.xfail(reason="known limitation (issue 7): without relocalisation the second map's scale comes "
-                          "from the last speed, which is off by up to 50% (oracle world, seeds 0-3: 0.86, "
-                          "1.04, 0.51, 1.21; seed 0 gives 0.76 since the initialiser refuses "
-                          "rotation-explained reconstructions)", strict=False)
 def test_blank_frames_keep_the_scale_across_the_loss():
-    _, seq, vo = _run_with_blank_frames()
+    # relocalisation continues in the same map, so the scale after the gap is the map's own: seeds
+    # 0-7 gave ratios 0.972-1.044 (before relocalisation, a new map scaled by the last speed: 0.51-1.21)
+    ratios = []
+    for seed in range(4):
+        _, seq, vo = _run_with_blank_frames(seed)
+        _, T, idx = vo.trajectory
+        assert vo.relocalised_frames == [63], seed
+        ratios.append(_scale_ratio(seq, T, idx, 60, 63))
+    assert np.all(np.abs(np.array(ratios) - 1.0) < 0.10), ratios
+
+
+def test_relocalisation_is_deterministic():
+    runs = [_run_with_blank_frames(seed=1, blank=range(40, 43), frames=60)[2].trajectory for _ in range(2)]
+    for a, b in zip(*runs):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_long_loss_starts_a_new_map_placed_from_the_last_poses():
+    # 20 blank frames, the map given up after 5 failed ones: a new map initialised after the gap,
+    # placed by extrapolating the last good poses and scaled by their median speed
+    cfg = {**CFG, "relocalisation": {"max_lost_frames": 5}}
+    world, seq, vo = _run_with_blank_frames(blank=range(60, 80), cfg=cfg)
     _, T, idx = vo.trajectory
-    before, after = idx < 60, idx > 62
-    scales = []
-    for part in (before, after):
-        _, _, _, s = align_trajectory(seq.groundtruth[idx[part]], T[part], "sim3")
-        scales.append(s)
-    # the second map's scale comes from the last speed: within 15% of the first map's
-    assert scales[1] / scales[0] == pytest.approx(1.0, rel=0.15)
+    assert vo.counters["new_maps"] == 1 and len(vo.maps) == 2 and vo.relocalised_frames == []
+    assert vo.maps[1]["anchor"] == "extrapolated" and vo.maps[1]["start_frame"] == 80
+    assert vo.counters["relocalisation_attempts"] == 5
+    assert not set(idx.tolist()) & set(range(60, 80)) and idx[-1] == 109
+
+
+def test_without_relocalisation_a_new_map_starts_at_the_loss():
+    cfg = {**CFG, "relocalisation": {"max_lost_frames": 0}}
+    _, _, vo = _run_with_blank_frames(cfg=cfg)
+    assert len(vo.maps) == 2 and vo.counters["new_maps"] == 1  # re-initialised at once, as before relocalisation
+    assert "relocalisation_attempts" not in vo.counters
 
 
 def test_distorted_camera_measurements_are_undistorted():

@@ -47,5 +47,13 @@ mapping:
   max_keyframes: 30
   pipelined_ba: false
   ba_worker: process
+relocalisation:
+  max_lost_frames: 40
+  keyframes: 3
+  min_inliers: 40
+  ransac_threshold_px: 4.0
+  ransac_iterations: 200
+  ransac_confidence: 0.99
+  ransac_seed: 0
 output:
   json_every: 100

@@ -1,8 +1,8 @@
 """VO settings: dataclasses with defaults for every threshold, loaded from YAML.
 
 A YAML file has one mapping per section (``frontend``, ``initializer``, ``tracking``, ``mapping``,
-``output``); any key it leaves out keeps its default. An unknown section or key, or a value of the
-wrong type, is a ConfigError naming the key and the file.
+``relocalisation``, ``output``); any key it leaves out keeps its default. An unknown section or
+key, or a value of the wrong type, is a ConfigError naming the key and the file.
 """
 from __future__ import annotations
 
@@ -145,6 +145,28 @@ class MappingConfig:
 
 
 @dataclass
+class RelocalisationConfig:
+    """After a loss (fewer than tracking.min_inliers pose inliers) the map is kept and each new
+    frame is matched against the newest keyframes (vo/relocalisation.py): tracker from the
+    keyframe's keypoints, PnP + RANSAC on their map points, pose-only on the matches. A new map is
+    started only after ``max_lost_frames`` frames failed in a row."""
+
+    #: failed frames in a row before the map is given up and a new one initialised (placed from the
+    #: last good poses at their median speed); 0: a new map at once, without relocalisation
+    max_lost_frames: int = 40
+    #: newest keyframes (still in the map) tried per frame, newest first
+    keyframes: int = 3
+    #: pose-only inliers (chi^2 2 dof <= tracking.huber) that accept a relocalised pose
+    min_inliers: int = 40
+    #: PnP + RANSAC (AP3P on minimal sets of 4, vo/relocalisation.py): reprojection threshold
+    #: (undistorted px), most iterations, confidence (stops earlier), and the seed of the draws
+    ransac_threshold_px: float = 4.0
+    ransac_iterations: int = 200
+    ransac_confidence: float = 0.99
+    ransac_seed: int = 0
+
+
+@dataclass
 class OutputConfig:
     """Run outputs: run.json is rewritten every ``json_every`` frames and at the end."""
 
@@ -157,6 +179,7 @@ class VOConfig:
     initializer: InitializerConfig = field(default_factory=InitializerConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
+    relocalisation: RelocalisationConfig = field(default_factory=RelocalisationConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
     def __post_init__(self):
@@ -197,10 +220,20 @@ def validate(cfg: VOConfig, source: str) -> None:
     positive = {"frontend.num_features": fe.num_features, "mapping.window": m.window,
                 "mapping.max_keyframes": m.max_keyframes, "tracking.min_inliers": cfg.tracking.min_inliers,
                 "initializer.ransac_iterations": cfg.initializer.ransac_iterations,
-                "output.json_every": cfg.output.json_every}
+                "output.json_every": cfg.output.json_every,
+                "relocalisation.keyframes": cfg.relocalisation.keyframes,
+                "relocalisation.min_inliers": cfg.relocalisation.min_inliers,
+                "relocalisation.ransac_iterations": cfg.relocalisation.ransac_iterations}
     for name, value in positive.items():
         if value < 1:
             raise ConfigError(f"{source}: {name} must be >= 1, got {value}")
+    rl = cfg.relocalisation
+    if rl.max_lost_frames < 0:
+        raise ConfigError(f"{source}: relocalisation.max_lost_frames must be >= 0, got {rl.max_lost_frames}")
+    if not rl.ransac_threshold_px > 0:
+        raise ConfigError(f"{source}: relocalisation.ransac_threshold_px must be > 0, got {rl.ransac_threshold_px}")
+    if not 0 < rl.ransac_confidence < 1:
+        raise ConfigError(f"{source}: relocalisation.ransac_confidence must be in (0, 1), got {rl.ransac_confidence}")
     if m.max_keyframes < m.window + 2:
         raise ConfigError(f"{source}: mapping.max_keyframes ({m.max_keyframes}) must be at least "
                           f"mapping.window + 2 ({m.window + 2})")

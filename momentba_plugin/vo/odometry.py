@@ -7,10 +7,18 @@ mapping). Every frame the tracker matches the live tracks against the previous f
 `tracking.match_against: previous`: image motion and appearance change stay those of one frame) or
 against the reference image (`keyframe`: the newest keyframe, or the initialisation's reference
 frame), with search centres from the predicted pose: mapped tracks at their point's
-projection, candidates at their last position moved by the predicted motion at the median depth. When tracking is lost the last tracked frame becomes the reference of a new
-initialisation, and the new map is placed at that frame's pose with the scale chosen so the first
-new motion has the last known speed. Frames between a reference and the frame that initialises get
-their poses afterwards (pose-only against the new map), so they are not lost.
+projection, candidates at their last position moved by the predicted motion at the median depth.
+
+When tracking is lost (fewer than ``tracking.min_inliers`` pose inliers) the state becomes LOST and
+the map is kept: that frame and each following one is matched against the newest keyframes
+(vo/relocalisation.py: tracker from the keyframe's keypoints, PnP + RANSAC, pose-only). A
+relocalised frame becomes a keyframe of the same map (same scale) and tracking resumes from it.
+After ``relocalisation.max_lost_frames`` failed frames in a row (0: at once, without trying) the
+map is given up: a new initialisation starts (from the last tracked frame when that is the
+previous one, else from the current frame), and the new map is placed at that frame's pose
+(extrapolated from the last good poses) with the scale chosen so the first new motion has the
+median speed of the last tracked steps. Frames between a reference and the frame that initialises
+get their poses afterwards (pose-only against the new map), so they are not lost.
 
 Local BA: synchronous by default (inside the keyframe step). With ``mapping.pipelined_ba`` the
 keyframe step inserts the keyframe, triangulates, copies the BA window out (`prepare_local_ba`) and
@@ -50,12 +58,13 @@ from momentba_plugin.vo.map import Map
 from momentba_plugin.vo.mapping_worker import make_worker
 from momentba_plugin.vo.measurements import floored_information, isotropic_part, to_undistorted
 from momentba_plugin.vo.poses import orthonormalised, power
+from momentba_plugin.vo.relocalisation import Relocaliser
 from momentba_plugin.vo.tracking import optimise_pose, search_centres, track_into
 from momentba_plugin.vo.tracks import Tracks
 
 log = logging.getLogger(__name__)
 
-INITIALISING, TRACKING = "initialising", "tracking"
+INITIALISING, TRACKING, LOST = "initialising", "tracking", "lost"
 #: tracked steps whose median speed carries the scale over to a new map
 SPEED_WINDOW = 10
 
@@ -160,6 +169,10 @@ class VisualOdometry:
         #: the pipelined local BA's worker (started here: a process imports while the map initialises)
         self._worker = make_worker(self.config.mapping.ba_worker) if self.config.mapping.pipelined_ba else None
         self._pending: Optional[_PendingBA] = None
+        self._relocaliser = Relocaliser(self.config.relocalisation, self.config.tracking, tracker, camera,
+                                        self._calibration)
+        self._failed_relocalisations = 0   # frames in a row since the loss that did not relocalise
+        self.relocalised_frames: list = []  # frame indices where relocalisation succeeded
 
     # ------------------------------------------------------------------------------ public surface
     @property
@@ -184,11 +197,7 @@ class VisualOdometry:
         pose is written, the keyframes released and the SolverError raised."""
         try:
             if self._pending is not None:
-                t0 = time.perf_counter()
-                try:
-                    self._apply_pending()
-                finally:
-                    self.timings["mapping"] += time.perf_counter() - t0
+                self._apply_pending_timed()
         finally:
             self.close()
             self._retire(self.map.keyframe_list())
@@ -218,6 +227,8 @@ class VisualOdometry:
         n_before = len(self.frame_indices)
         if self.state == INITIALISING:
             self._initialise(cur)
+        elif self.state == LOST:
+            self._relocalise(cur)
         else:
             self._track(cur)
         self._prev = cur
@@ -438,6 +449,7 @@ class VisualOdometry:
         self._mapped_at_kf = int(tr.mapped.sum())
         self._rebase(cur)
         self._append_new_rows(kf1)
+        self._relocaliser.remember(kf1.id, cur.image, tr.track_id, tr.uv_d)
         self._init = None
         return True
 
@@ -518,9 +530,7 @@ class VisualOdometry:
         T_pred = self._predict(cur.index)
         tf, idx, has_point = self._track_live(cur, T_pred, T_last, self._median_depth(T_last))
         if self._pending is not None:  # the fixed point where a pipelined BA is applied
-            t0 = time.perf_counter()
-            self._apply_pending()
-            self.timings["mapping"] += time.perf_counter() - t0
+            self._apply_pending_timed()
             T_pred = self._predict(cur.index)  # from the refined keyframe, as without the pipeline
             idx, has_point = self._point_rows()  # culling moved the points' rows
         newest = self.map.newest
@@ -560,7 +570,12 @@ class VisualOdometry:
             self._keyframe(cur)
             self.timings["mapping"] += time.perf_counter() - t0
             self._mapped_at_kf = int(self.tracks.mapped.sum())
-        if self._pending is None or self._pending.index != cur.index:  # else: written after its BA
+        self._emit_unless_pending(cur)
+
+    def _emit_unless_pending(self, cur: _Frame) -> None:
+        """Write `cur`'s row with the last tracked pose, unless its keyframe BA is pending (then the
+        row is written when the BA is applied)."""
+        if self._pending is None or self._pending.index != cur.index:
             self._emit(cur.index, cur.timestamp, self._T_last)
 
     def _keyframe(self, cur: _Frame) -> None:
@@ -591,6 +606,7 @@ class VisualOdometry:
                 self._pending = _PendingBA(kf.id, cur.index, cur.timestamp, kf.T_cw.copy(), problem)
         self._rebase(cur)
         self._append_new_rows(kf)
+        self._relocaliser.remember(kf.id, cur.image, tr.track_id, tr.uv_d)
 
     def _after_local_ba(self, kf, ba: Optional[lm.LocalBAResult]) -> int:
         """What follows keyframe `kf`'s local BA (or its absence, ba None): statistics, point
@@ -619,6 +635,14 @@ class VisualOdometry:
         finally:
             self.timings["ba_wait"] += time.perf_counter() - t0
 
+    def _apply_pending_timed(self) -> None:
+        """`_apply_pending`, its time counted as mapping."""
+        t0 = time.perf_counter()
+        try:
+            self._apply_pending()
+        finally:
+            self.timings["mapping"] += time.perf_counter() - t0
+
     def _apply_pending(self) -> None:
         """Apply the pending local BA (by id), cull, and write the keyframe frame's row with the
         refined pose, which becomes the last tracked pose (the keyframe is still the newest tracked
@@ -633,15 +657,62 @@ class VisualOdometry:
         self._T_last = kf.T_cw
 
     def _lost(self, cur: _Frame, reason: str) -> None:
-        """Tracking failed at `cur`: retire the map and initialise anew from the last tracked frame."""
-        log.info("frame %d: tracking lost (%s); re-initialising from frame %d", cur.index, reason, self._last_index)
+        """Tracking failed at `cur`: keep the map and try to relocalise from this frame on (or give
+        the map up at once with ``relocalisation.max_lost_frames`` 0)."""
         self.counters["losses"] += 1
+        if self.config.relocalisation.max_lost_frames == 0:
+            log.info("frame %d: tracking lost (%s)", cur.index, reason)
+            self._new_map(cur)
+            return
+        log.info("frame %d: tracking lost (%s); relocalising", cur.index, reason)
+        self.state = LOST
+        self._failed_relocalisations = 0
+        self._relocalise(cur)
+
+    def _relocalise(self, cur: _Frame) -> None:
+        """One lost frame: relocalise it in the map and resume tracking, or count the failure and
+        give the map up after ``relocalisation.max_lost_frames`` of them."""
+        if self._pending is not None:  # the BA of the last keyframe before the loss
+            self._apply_pending_timed()
+        t0 = time.perf_counter()
+        found = self._relocaliser.relocalise(cur.image, self.map, self._predict(cur.index))
+        self.timings["relocalise"] += time.perf_counter() - t0
+        self.counters["relocalisation_attempts"] += 1
+        if found is None:
+            self._failed_relocalisations += 1
+            if self._failed_relocalisations >= self.config.relocalisation.max_lost_frames:
+                log.info("frame %d: not relocalised in %d frames; starting a new map", cur.index,
+                         self._failed_relocalisations)
+                self._new_map(cur)
+            return
+        log.info("frame %d: relocalised against keyframe %d (%d inliers) after %d failed frames", cur.index,
+                 found.kf_id, len(found.point_id), self._failed_relocalisations)
+        self.counters["relocalisations"] += 1
+        self.relocalised_frames.append(cur.index)
+        tr = self.tracks
+        tr.clear()
+        tr.add(found.uv_d, found.uv, found.cov)
+        tr.info, tr.point_id = found.info.copy(), found.point_id.copy()
+        self.map.points.count(found.point_id, np.ones(len(found.point_id), bool))
+        self._measure_stats(found.cov)
+        self._set_last(cur.index, found.T_cw)
+        self.state = TRACKING
+        t0 = time.perf_counter()
+        self._keyframe(cur)  # the relocalised frame joins the map: new tracks start here
+        self.timings["mapping"] += time.perf_counter() - t0
+        self._mapped_at_kf = int(tr.mapped.sum())
+        self._emit_unless_pending(cur)
+
+    def _new_map(self, cur: _Frame) -> None:
+        """Retire the map and initialise anew: from the last tracked frame when it is the previous
+        one (then `cur` is the first frame tracked against it), else from `cur`."""
+        self.counters["new_maps"] += 1
         self._retire(self.map.keyframe_list())
         self.map = Map(self.config.mapping.max_keyframes)
+        self._relocaliser.forget()
         self.state = INITIALISING
-        anchor = self._anchor_at(self._last_index)
         if self._prev is not None and self._prev.index == self._last_index:
-            self._start_init(self._prev, anchor)
+            self._start_init(self._prev, self._anchor_at(self._last_index))
             self._initialise(cur)
         else:
             self._start_init(cur, self._anchor_at(cur.index))

@@ -4,8 +4,10 @@ Writes into ``out``:
 - ``trajectory.txt``: TUM, ``T_wc``, the sequence's own timestamps, one line per frame with a pose,
   flushed line by line (a crash keeps every pose written);
 - ``keyframes.txt``: TUM, the final pose of each keyframe, written when it leaves the map;
-- ``run.json``: settings, versions, per-stage timings, frames tracked / lost, ``frame_indices`` (the
-  sequence index of each trajectory row), ``frames_total``, covariance statistics, the pipelined
+- ``run.json``: settings, versions, per-stage timings, frames tracked / lost (``lost_frame_indices``:
+  processed frames without a pose), frames relocalised after a loss (``relocalised_frame_indices``;
+  ``counters`` has ``losses``, ``relocalisations``, ``relocalisation_attempts``, ``new_maps``),
+  ``frame_indices`` (the sequence index of each trajectory row), ``frames_total``, covariance statistics, the pipelined
   BA's worker (``mapping_worker``: start-up and transfer seconds; null when off); rewritten every
   ``config.output.json_every`` frames and at the end (atomically: a reader never sees half a file).
 
@@ -127,6 +129,8 @@ class Runner:
             "frames_lost": len(lost),
             "lost_frame_indices": lost,
             "skipped_frame_indices": sorted(skipped),
+            "frames_relocalised": len(vo.relocalised_frames),
+            "relocalised_frame_indices": list(map(int, vo.relocalised_frames)),
             "frame_indices": idx,
             "keyframes": keyframes_written,
             "maps": vo.maps,
