@@ -4,9 +4,9 @@ PY      := .venv/bin/python
 STAMP   := .venv/.installed
 TORCH   := torch==2.13.0
 # extras installed into the venv (setup.cfg [options.extras_require])
-EXTRAS  := test
+EXTRAS  := test,docs
 
-.PHONY: demo test test-slow venv clean
+.PHONY: demo test test-slow venv clean api-docs results
 
 venv: $(STAMP)
 
@@ -25,6 +25,15 @@ test: $(STAMP)
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
+
+# API reference from the docstrings (pdoc, the docs extra) into build/api/ (git-ignored)
+api-docs: $(STAMP)
+	$(PY) docs/build_api.py --out build/api
+
+# re-run the shared-clips and synthetic-suite experiments; rewrite docs/results.md and the
+# README's headline table (eval/write_results.py)
+results: $(STAMP)
+	$(PY) eval/write_results.py --workers 2 --force
 
 clean:
 	rm -rf .venv demo_out .pytest_cache
