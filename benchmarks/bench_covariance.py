@@ -18,7 +18,6 @@ blocks stay in the heap, so new buffers do not page-fault), to time the step as 
 from __future__ import annotations
 
 import argparse
-import ctypes
 import os
 import time
 
@@ -171,9 +170,11 @@ def kernel_description() -> str:
     """Which build of the compiled kernel runs here (or why none does)."""
     if not fastpath.built():
         return "not built (torch path only)"
-    names = {3: "AVX-512", 2: "AVX2+FMA", 1: "SSE2", 0: "portable C"}
-    instance = ctypes.CDLL(str(fastpath.library_path())).mb_instance()
-    return f"{names.get(instance, instance)} instance" + ("" if fastpath.available() else f", disabled by {fastpath.ENV_DISABLE}")
+    names = {"avx512": "AVX-512", "avx2": "AVX2+FMA", "sse2": "SSE2", "portable": "portable C"}
+    instance = fastpath.instance()
+    if instance is None:
+        return f"built, not used (torch path: {fastpath.ENV_DISABLE}=1 or a CPU without AVX2; {fastpath.ENV_ISA} picks one)"
+    return f"{names[instance]} instance"
 
 
 def main(argv=None) -> int:

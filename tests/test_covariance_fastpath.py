@@ -2,7 +2,9 @@
 
 Each case runs the public functions twice: with MOMENTBA_NO_FASTPATH=1 (the torch reference) and
 without (the kernel; a spy checks it really ran). Tolerances are float32's: the two paths sum the
-same float32 terms in different orders, with different exp implementations.
+same float32 terms in different orders, with different exp implementations. The kernel instance is
+the one MOMENTBA_FASTPATH_ISA names (`make test-isa` runs this file with sse2), else the widest the
+CPU runs; the last tests compare every instance the CPU runs.
 """
 import numpy as np
 import pytest
@@ -11,6 +13,7 @@ import torch
 from momentba_plugin.covariance import CovFlag, covariance_from_response, fastpath, locate_peaks, moment_covariance
 from momentba_plugin.covariance.model import make_covariance
 from momentba_plugin.covariance.peak import subpixel_peak
+from momentba_plugin.errors import ConfigError
 
 pytestmark = pytest.mark.skipif(not fastpath.built(), reason="compiled covariance kernel not built (pip install -e .)")
 
@@ -24,8 +27,13 @@ MU_TOL = dict(rtol=0.0, atol=1e-5)  # cells
 
 @pytest.fixture
 def kernel_calls(monkeypatch):
-    """Counts the kernel calls; the fast path is enabled whatever the environment says."""
+    """Counts the kernel calls; the fast path is enabled whatever the environment says (the SSE2
+    instance on a CPU without AVX2, where it is off by default)."""
     monkeypatch.delenv(fastpath.ENV_DISABLE, raising=False)
+    if not fastpath.available() and fastpath.supported_instances():
+        monkeypatch.setenv(fastpath.ENV_ISA, fastpath.supported_instances()[0])
+    if not fastpath.available():
+        pytest.skip("the covariance kernel has no instance this CPU runs")
     calls = []
     real = fastpath.covariance
 
@@ -374,3 +382,51 @@ def test_calls_from_two_threads_at_once(kernel_calls, rng):
         for _ in range(5):
             got = list(ex.map(lambda C: covariance_from_response(C, **OPTS).Sigma, maps))
             assert all(torch.equal(a, b) for a, b in zip(got, expected))
+
+
+def test_isa_variable_picks_each_instance_the_cpu_runs(monkeypatch, kernel_calls, rng):
+    # the same maps on every instance: the same flags and peaks, float32 agreement with torch and
+    # with each other (different vector widths sum in different orders)
+    C = gaussian_maps(rng, 300)
+    C[::7] = random_maps(rng, 300)[::7]
+    ref = reference(monkeypatch, lambda: covariance_from_response(C, **OPTS))
+    names = fastpath.supported_instances()
+    assert "sse2" in names  # baseline x86-64
+    results = {}
+    for name in names:
+        monkeypatch.setenv(fastpath.ENV_ISA, name.upper() if name == "sse2" else name)  # case-insensitive
+        assert fastpath.instance() == name
+        n = len(kernel_calls)
+        results[name] = covariance_from_response(C, **OPTS)
+        assert len(kernel_calls) == n + 1
+        assert fastpath._library().mb_instance() == fastpath.ISA_CODES[name]  # the C side ran it
+        assert_same_result(ref, results[name])
+    for name in names[1:]:
+        assert_same_result(results[names[0]], results[name])
+    monkeypatch.setenv(fastpath.ENV_ISA, "")  # empty: the widest, but never SSE2 (torch is as fast)
+    assert fastpath.instance() == (None if names == ("sse2",) else names[-1])
+
+
+@pytest.mark.parametrize("value", ["avx", "sse4", "AVX-512", "1"])
+def test_unknown_isa_value_is_a_config_error(monkeypatch, rng, value):
+    monkeypatch.delenv(fastpath.ENV_DISABLE, raising=False)
+    monkeypatch.setenv(fastpath.ENV_ISA, value)
+    with pytest.raises(ConfigError, match=f"MOMENTBA_FASTPATH_ISA='{value}': expected one of sse2, avx2, avx512"):
+        covariance_from_response(gaussian_maps(rng, 3), **OPTS)
+    monkeypatch.setenv(fastpath.ENV_DISABLE, "1")  # the spelling is checked on the torch path too
+    with pytest.raises(ConfigError, match="MOMENTBA_FASTPATH_ISA"):
+        fastpath.available()
+
+
+def test_an_instance_the_cpu_lacks_is_a_config_error(monkeypatch, rng):
+    missing = [name for name in fastpath.ISA_CODES if name not in fastpath.supported_instances()]
+    if not missing:
+        pytest.skip("this CPU runs every kernel instance (sse2, avx2, avx512)")
+    monkeypatch.delenv(fastpath.ENV_DISABLE, raising=False)
+    monkeypatch.setenv(fastpath.ENV_ISA, missing[-1])
+    with pytest.raises(ConfigError, match=f"MOMENTBA_FASTPATH_ISA='{missing[-1]}': this CPU does not run it"):
+        covariance_from_response(gaussian_maps(rng, 3), **OPTS)
+    assert fastpath._library().mb_select(fastpath.ISA_CODES[missing[-1]]) == -1  # nor does the C side take it
+    monkeypatch.setenv(fastpath.ENV_DISABLE, "1")  # the torch path runs, whatever the instance asked
+    assert not fastpath.available()
+    assert torch.isfinite(covariance_from_response(gaussian_maps(rng, 3), **OPTS).Sigma).all()

@@ -54,8 +54,9 @@ enum { P_INV_TAU, P_FLOOR, P_FLAT_SPAN, P_Z_MIN, P_INV2S2, P_CELL, P_EIG_MIN, P_
 /* Max, min and NaN over a map's valid cells, and the first cell holding the max (scan_map) */
 typedef struct { float max, min; int64_t idx; int nan; } map_stats;
 
-/* version of mb_covariance's arguments and outputs: fastpath.py refuses a library built from another */
-#define MB_ABI 2
+/* version of mb_covariance's arguments and outputs, and of the instance functions (mb_instance,
+ * mb_supports, mb_select): fastpath.py refuses a library built from another */
+#define MB_ABI 3
 int mb_abi(void) { return MB_ABI; }
 int mb_max_side(void) { return MB_MAX_SIDE; }
 int mb_param_count(void) { return P_COUNT; }
@@ -168,25 +169,49 @@ MB_INLINE void clamp_eigenvalues(double a, double b, double c, const double *p, 
 #undef MB_ENTRY_TARGET
 
 typedef int (*covariance_fn)(MB_ARGS);
-static covariance_fn pick_instance(void)
+/* instance codes (mb_instance, mb_supports, mb_select): 3 AVX-512, 2 AVX2, 1 SSE2 */
+static int cpu_runs(int code)
 {
     __builtin_cpu_init();
-    if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("avx512dq") &&
-        __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") &&
-        __builtin_cpu_supports("bmi2"))
-        return covariance_body_avx512;
-    if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") && __builtin_cpu_supports("bmi2"))
-        return covariance_body_avx2;
-    return covariance_body_sse2;
+    int avx2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") && __builtin_cpu_supports("bmi2");
+    switch (code) {
+    case 3:
+        return avx2 && __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+               __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512vl");
+    case 2: return avx2;
+    case 1: return 1; /* baseline x86-64 */
+    default: return 0;
+    }
 }
 
+static const covariance_fn instances[4] = {NULL, covariance_body_sse2, covariance_body_avx2, covariance_body_avx512};
 static covariance_fn instance;
-__attribute__((constructor)) static void choose_instance(void) { instance = pick_instance(); }
+/* the widest instance this CPU runs, chosen when the library loads */
+__attribute__((constructor)) static void choose_instance(void)
+{
+    for (int code = 3; code >= 1; code--)
+        if (cpu_runs(code)) {
+            instance = instances[code];
+            return;
+        }
+}
 
-/* which instance runs here: 3 AVX-512, 2 AVX2, 1 SSE2 (for the benchmark's header) */
+/* which instance runs now (for the benchmark's header and fastpath.py) */
 int mb_instance(void)
 {
-    return instance == covariance_body_avx512 ? 3 : (instance == covariance_body_avx2 ? 2 : 1);
+    for (int code = 3; code >= 1; code--)
+        if (instance == instances[code]) return code;
+    return 0;
+}
+/* 1 when this CPU runs instance `code`, else 0 */
+int mb_supports(int code) { return cpu_runs(code); }
+/* run instance `code` from the next mb_covariance call on (MOMENTBA_FASTPATH_ISA): 0, or -1 when
+ * this CPU does not run it (nothing changes then). Not to be called during an mb_covariance call. */
+int mb_select(int code)
+{
+    if (!cpu_runs(code)) return -1;
+    instance = instances[code];
+    return 0;
 }
 #else
 #define VL 4
@@ -197,7 +222,10 @@ int mb_instance(void)
 #undef MB_ISA
 #undef MB_ENTRY_TARGET
 #define instance covariance_body_portable
+/* one portable instance, code 0 */
 int mb_instance(void) { return 0; }
+int mb_supports(int code) { return code == 0; }
+int mb_select(int code) { return code == 0 ? 0 : -1; }
 #endif
 
 /* ---- Threads ----
