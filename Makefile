@@ -6,7 +6,7 @@ TORCH   := torch==2.13.0
 # extras installed into the venv (setup.cfg [options.extras_require])
 EXTRAS  := test,docs
 
-.PHONY: demo test test-slow venv clean api-docs results
+.PHONY: demo test test-slow venv clean api-docs results browser
 
 venv: $(STAMP)
 
@@ -19,6 +19,16 @@ $(STAMP): setup.cfg pyproject.toml setup.py momentba_plugin/covariance/_fastpeak
 
 demo: $(STAMP)
 	.venv/bin/momentba demo --out demo_out
+
+# Debian's Chromium, for the headless-browser test of report.html (tests/test_report.py): nothing to
+# do where a Chromium is on PATH; where apt-get cannot install it (no root, no network) it says so
+# and that test skips with the reason
+BROWSER_APT := apt-get install -y --no-install-recommends chromium
+browser:
+	@command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || \
+	  { SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); command -v apt-get >/dev/null 2>&1 && \
+	    { $$SUDO $(BROWSER_APT) || { $$SUDO apt-get update && $$SUDO $(BROWSER_APT); }; }; } || \
+	  echo "make browser: could not install chromium; the report's browser test will skip"
 
 test: $(STAMP)
 	$(PY) -m pytest -q
