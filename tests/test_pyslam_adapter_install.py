@@ -56,6 +56,7 @@ def fake_pyslam(monkeypatch):
     params = type("Parameters", (), dict(USE_CPP_CORE=False, kUseLoopClosing=False,
                                          kMaxOutliersRatioInPoseOptimization=0.9))
     module("pyslam")
+    module("pyslam.config", cfg=None)  # imported first: its Config() puts pyslam's native modules on sys.path
     module("pyslam.config_parameters", Parameters=params)
     opt = module("pyslam.slam.optimizer_g2o", local_bundle_adjustment=original_lba,
                  local_bundle_adjustment_parallel=original_lba_parallel, pose_optimization=original_pose)
@@ -140,8 +141,43 @@ def test_install_refuses_loaded_cpp_optimizer(fake_pyslam):
 def test_install_without_pyslam_names_the_fix(monkeypatch):
     monkeypatch.delenv("PYSLAM_USE_CPP", raising=False)
     monkeypatch.setitem(sys.modules, "pyslam", None)  # import of pyslam fails
-    with pytest.raises(ConfigError, match="PYTHONPATH"):
+    with pytest.raises(adapter.PyslamImportError, match="PYTHONPATH"):
         adapter.install()
+
+
+def test_install_imports_pyslam_config_first(fake_pyslam, monkeypatch):
+    """pyslam.slam needs the native modules that importing pyslam.config puts on the path."""
+    order = []
+    real_import = adapter.importlib.import_module
+    monkeypatch.setattr(adapter.importlib, "import_module", lambda name: order.append(name) or real_import(name))
+    adapter.install()
+    assert order.index("pyslam.config") < order.index("pyslam.slam")
+
+
+@pytest.mark.parametrize("failure", [AttributeError("'NoneType' object has no attribute 'items'"),
+                                     SystemExit(1), RuntimeError("boom")])
+def test_every_import_failure_is_a_momentba_error(fake_pyslam, monkeypatch, failure):
+    """pyslam masks a missing native module as an AttributeError and exits when its C++ core is
+    missing; install() turns each into a PyslamImportError naming the module."""
+    def fail(name):
+        raise failure
+
+    monkeypatch.delitem(sys.modules, "pyslam.slam.frame")
+    real_import = adapter.importlib.import_module
+    monkeypatch.setattr(adapter.importlib, "import_module",
+                        lambda name: fail(name) if name == "pyslam.slam.frame" else real_import(name))
+    with pytest.raises(adapter.PyslamImportError, match="cannot import pyslam.slam.frame") as info:
+        adapter.install()
+    if isinstance(failure, AttributeError):
+        assert "import pyslam.config before pyslam.slam" in str(info.value)
+    assert not adapter.is_installed()
+
+
+def test_install_names_a_missing_pyslam_function(fake_pyslam):
+    del fake_pyslam["pyslam.slam.optimizer_g2o"].pose_optimization
+    with pytest.raises(ConfigError, match="pyslam.slam.optimizer_g2o has no pose_optimization"):
+        adapter.install()
+    assert not adapter.is_installed()
 
 
 @pytest.mark.skipif(importlib.util.find_spec("pyslam") is None,

@@ -92,16 +92,78 @@ def test_matcher_ratio_test_and_one_to_one():
 
 def test_track_returns_pyslam_tracking_result(tracker, images):
     img, shifted = images
-    kps, _ = tracker.detectAndCompute(img)
+    kps, des = tracker.detectAndCompute(img)
     ref = np.array([k.pt for k in kps], dtype=np.float32)
-    res = tracker.track(img, shifted, ref, None)
-    assert res.kps_cur.dtype == np.float32 and res.kps_cur.shape == res.kps_ref.shape == (len(res.idxs_ref), 2)
-    assert res.idxs_ref.dtype == np.int64 and np.array_equal(res.kps_ref_matched, ref[res.idxs_ref])
-    np.testing.assert_array_equal(res.kps_ref_matched, res.kps_ref)
+    res = tracker.track(img, shifted, ref, des)  # e7a0628's call, without the masks
+    assert res.kps_cur.dtype == res.kps_ref.dtype == np.float32 and np.array_equal(res.kps_ref, ref)
+    assert res.idxs_ref.dtype == res.idxs_cur.dtype == np.int64 and len(res.idxs_ref) == len(res.idxs_cur)
+    np.testing.assert_array_equal(res.kps_ref_matched, res.kps_ref[res.idxs_ref])
     np.testing.assert_array_equal(res.kps_cur_matched, res.kps_cur[res.idxs_cur])
     assert len(res.idxs_ref) > 0.8 * len(ref)
-    assert np.median(np.linalg.norm(res.kps_cur - res.kps_ref - SHIFT, axis=1)) < 0.1
+    assert np.median(np.linalg.norm(res.kps_cur_matched - res.kps_ref_matched - SHIFT, axis=1)) < 0.1
     assert res.cov_cur.shape == (len(res.idxs_ref), 2, 2)
+    assert res.des_cur.shape == (len(res.kps_cur), des.shape[1])
+
+
+def test_track_tops_up_to_num_features_away_from_the_tracks(tracker, images):
+    """pyslam's main_vo.py tracks the returned kps_cur next and re-detects only for its LK tracker:
+    the tracker itself keeps num_features points, new ones a patch away from every track."""
+    img, shifted = images
+    kps, _ = tracker.detectAndCompute(img)
+    few = np.array([k.pt for k in kps[:20]], dtype=np.float32)
+    res = tracker.track(img, shifted, few, None)
+    n = len(res.idxs_cur)
+    assert n > 15 and len(res.kps_cur) > n
+    assert len(res.kps_cur) <= tracker.num_features
+    new, tracked = res.kps_cur[n:], res.kps_cur[:n]
+    gap = np.linalg.norm(new[:, None] - tracked[None], axis=2).min()
+    assert gap > tracker.keypoint_size
+    # the next step tracks all of them (what main_vo.py does with kps_cur)
+    again = tracker.track(shifted, shifted, res.kps_cur, res.des_cur)
+    assert len(again.idxs_ref) > 0.8 * len(res.kps_cur)
+
+
+def test_track_masks(tracker, images):
+    """mask_ref: reference points outside are not tracked; mask_cur: no track or new point outside."""
+    img, shifted = images
+    kps, _ = tracker.detectAndCompute(img)
+    ref = np.array([k.pt for k in kps], dtype=np.float32)
+    left = np.zeros(img.shape[:2], np.uint8)
+    left[:, : img.shape[1] // 2] = 1
+    res = tracker.track(img, shifted, ref, None, mask_ref=left)
+    assert len(res.idxs_ref) > 0 and (res.kps_ref_matched[:, 0] <= img.shape[1] // 2).all()
+    res = tracker.track(img, shifted, ref, None, mask_cur=left)
+    assert (np.rint(res.kps_cur[:, 0]) < img.shape[1] // 2).all()
+    with pytest.raises(ConfigError, match="mask_cur: expected a mask of the image's shape"):
+        tracker.track(img, shifted, ref, None, mask_cur=left[:10])
+
+
+def test_bad_inputs_are_named(tracker, images):
+    img, shifted = images
+    bad = np.array([[10.0, 20.0], [np.nan, 5.0]], dtype=np.float32)
+    with pytest.raises(ConfigError, match="kps_ref: 1 of 2 keypoints are not finite"):
+        tracker.track(img, shifted, bad, None)
+    with pytest.raises(ConfigError, match="kps_ref: expected keypoints of shape"):
+        tracker.track(img, shifted, np.zeros((4, 3), np.float32), None)
+    with pytest.raises(ConfigError, match=r"image_ref is \(144, 192\) and image_cur \(100, 192\)"):
+        tracker.track(img, shifted[:100], np.zeros((0, 2), np.float32), None)
+    with pytest.raises(ConfigError, match="detectAndCompute image: expected a numpy image"):
+        tracker.detectAndCompute(None)
+    with pytest.raises(ConfigError, match="detectAndCompute mask"):
+        tracker.detectAndCompute(img, mask=np.ones((5, 5), np.uint8))
+    des = np.ones((3, 81), np.float32)
+    with pytest.raises(ConfigError, match="des2: descriptors contain NaN"):
+        DescriptorMatcher(0.8).match(None, None, des, np.full((3, 81), np.nan, np.float32))
+    with pytest.raises(ConfigError, match="des1 has 81 columns and des2 64"):
+        DescriptorMatcher(0.8).match(None, None, des, np.ones((3, 64), np.float32))
+
+
+def test_types_are_enum_members_with_names(tracker):
+    """pyslam prints matcher_type.name / tracker_type.name (tracking.py, visual_odometry.py) and
+    compares tracker_type with its own FeatureTrackerTypes members; configs write the string."""
+    for value in (tracker.tracker_type, tracker.matcher.matcher_type, tracker.matcher_type,
+                  tracker.feature_manager.detector_type, tracker.feature_manager.descriptor_type):
+        assert value.name == "MOMENTBA" and value == "MOMENTBA"
 
 
 def test_self_similarity_covariance_is_long_along_edges():
@@ -124,7 +186,10 @@ def numeric_undistortion_jacobian(cam, uv, h=1e-3):
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-14)
 
     def und(p):
-        return cv2.undistortPoints(p.reshape(-1, 1, 2), cam.K, cam.D, R=np.eye(3), P=cam.K, criteria=crit).reshape(-1, 2)
+        p = p.reshape(-1, 1, 2)
+        if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x: criteria only here (4.11 rejects the keyword below)
+            return cv2.undistortPointsIter(p, cam.K, cam.D, np.eye(3), cam.K, crit).reshape(-1, 2)
+        return cv2.undistortPoints(p, cam.K, cam.D, R=np.eye(3), P=cam.K, criteria=crit).reshape(-1, 2)
 
     J = np.zeros((len(uv), 2, 2))
     for k in range(2):
@@ -188,3 +253,31 @@ def test_learned_config_tracks_with_the_shipped_weights(images):
     res = learned.track(img, shifted, np.array([k.pt for k in kps]), des)
     err = np.linalg.norm(res.kps_cur_matched - res.kps_ref_matched - SHIFT, axis=1)
     assert len(res.idxs_ref) > 0.7 * len(kps) and (err < 1.0).mean() > 0.9
+
+
+def test_snap_moves_to_the_full_resolution_peak():
+    from adapters.pyslam.keypoints import snap_to_texture_peaks
+
+    texture = np.zeros((20, 20), np.float32)
+    texture[7, 9] = 2.0  # peak at (u, v) = (9, 7), an odd column
+    texture[14, 4] = 1.0
+    kps = np.array([[8.0, 8.0], [4.0, 14.0], [16.0, 2.0]])
+    np.testing.assert_array_equal(snap_to_texture_peaks(texture, kps, 1), [[9, 7], [4, 14], [16, 2]])
+    np.testing.assert_array_equal(snap_to_texture_peaks(texture, kps, 0), kps)
+
+
+def test_learned_keypoints_match_at_the_true_shift(images):
+    """The learned detector scores a stride-2 grid; pyslam matches keypoints detected in each image
+    independently, so with an odd shift (3 px in x) grid positions cannot correspond. After snapping
+    to full-resolution texture peaks, descriptor matches sit at the true shift."""
+    from adapters.pyslam.config import MOMENTBA_LEARNED
+
+    img, shifted = images
+    learned = build_tracker(**dict(MOMENTBA_LEARNED, num_features=120))
+    k1, d1 = learned.detectAndCompute(img)
+    k2, d2 = learned.detectAndCompute(shifted)
+    m = learned.matcher.match(img, shifted, d1, d2)
+    p1 = np.array([k.pt for k in k1])[m.idxs1]
+    p2 = np.array([k.pt for k in k2])[m.idxs2]
+    err = np.linalg.norm(p2 - p1 - SHIFT, axis=1)
+    assert len(err) > 30 and (err < 0.5).mean() > 0.8

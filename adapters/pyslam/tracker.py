@@ -1,15 +1,21 @@
 """A pyslam ``FeatureTracker`` backed by MomentBA's `SimilarityTracker`.
 
-Interface read at luigifreda/pyslam commit e7a0628acc71469a950096fa267d9bf76d22a04f
-(``pyslam/local_features/feature_tracker.py``, ``feature_matcher.py``,
-``pyslam/slam/feature_tracker_shared.py``): the tracker exposes ``feature_manager`` (pyramid
-arrays, descriptor norm and distances), ``matcher`` (``match(...)`` returning ``idxs1, idxs2``),
-``detectAndCompute(frame, mask=None) -> (list of cv2.KeyPoint, descriptors)`` and
-``track(image_ref, image_cur, kps_ref, des_ref) -> result with kps_ref, kps_cur, des_ref, des_cur,
-idxs_ref, idxs_cur, kps_ref_matched, kps_cur_matched``.
+Interface read at luigifreda/pyslam commits e7a0628acc71469a950096fa267d9bf76d22a04f and
+8a7b88b9e6be3f823d4330122ab6c7b3dcc89b8c (``pyslam/local_features/feature_tracker.py``,
+``feature_matcher.py``, ``pyslam/slam/feature_tracker_shared.py``, ``tracking.py``,
+``visual_odometry.py``): the tracker exposes ``feature_manager`` (pyramid arrays, descriptor norm
+and distances), ``matcher`` (``match(...)`` returning ``idxs1, idxs2``), ``tracker_type`` /
+``matcher_type`` / ``detector_type`` / ``descriptor_type`` as enum members (pyslam prints their
+``.name``), ``detectAndCompute(frame, mask=None) -> (list of cv2.KeyPoint, descriptors)`` and
+``track(image_ref, image_cur, kps_ref, des_ref, mask_ref=None, mask_cur=None) -> result with
+kps_ref, kps_cur, des_ref, des_cur, idxs_ref, idxs_cur, kps_ref_matched, kps_cur_matched``
+(8a7b88b added the masks; e7a0628 calls it without them).
 
 What each keypoint carries:
 
+- position: SimilarityTracker's detection moved to the strongest full-resolution Shi-Tomasi
+  response within +-1 px (`keypoints.snap_to_texture_peaks`; the learned detector scores a stride-2
+  grid, whose +-1 px quantisation cost pyslam's 0.28 px initializer test most of its inliers).
 - ``octave`` = 0: SimilarityTracker detects at full resolution. The pyramid arrays follow
   ``num_levels`` / ``scale_factor`` / ``sigma_level0`` as pyslam builds them, so ``octave`` is a
   valid index into ``scale_factors``, ``level_sigmas2`` and ``inv_level_sigmas2``; the default is
@@ -26,11 +32,14 @@ Covariance at detection (SLAM path): each keypoint's moment covariance of its ow
 response, the keypoint's patch searched around itself in its own image (``track(img, img, kps)``):
 how well the image content pins that point down, in each direction (an edge point is long along
 the edge). In ``track`` (pyslam's visual-odometry path) the covariance of the actual match is
-returned as ``cov_cur``.
+returned as ``cov_cur``, and the current keypoints are topped up with new detections away from the
+tracks whenever fewer than ``num_features`` were tracked: pyslam's ``main_vo.py`` re-detects only
+for its own LK tracker and otherwise tracks exactly the ``kps_cur`` it is given back.
 """
 from __future__ import annotations
 
 import dataclasses
+import enum
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -39,11 +48,24 @@ import numpy as np
 import torch
 
 from adapters.pyslam.attach import Detection
+from adapters.pyslam.checks import descriptor_array, image_shape, keypoint_array, mask_array
+from adapters.pyslam.keypoints import free_of, snap_to_texture_peaks
 from momentba_plugin.errors import ConfigError
+from momentba_plugin.frontend.detector import shi_tomasi_score
 from momentba_plugin.frontend.tracker import SimilarityTracker
 
-TRACKER_TYPE = "MOMENTBA"  #: tracker_type / detector_type / descriptor_type name of this tracker
+
+class MomentBAType(str, enum.Enum):
+    """The tracker / matcher / detector / descriptor type of this tracker. An enum member, as
+    pyslam's own types are (``tracking.py`` and ``visual_odometry.py`` print ``matcher_type.name``
+    and ``tracker_type.name``), and a ``str`` equal to ``"MOMENTBA"`` (what configs write)."""
+
+    MOMENTBA = "MOMENTBA"
+
+
+TRACKER_TYPE = MomentBAType.MOMENTBA  #: tracker_type / matcher_type / detector_type / descriptor_type
 DETECTIONS_KEPT = 8  #: recorded detections (images) kept for `detection_for`
+SNAP_RADIUS = 1  #: px: detections move to the strongest full-resolution Shi-Tomasi response this close
 
 
 class FeatureManager:
@@ -131,11 +153,16 @@ class DescriptorMatcher:
         if row_matching:
             raise ConfigError("MomentBA matcher: row (stereo) matching is not supported; use sensor_type: mono")
         ratio = self.ratio_test if ratio_test is None else float(ratio_test)
-        a = np.asarray(des1, np.float32).reshape(len(des1), -1)
-        b = np.asarray(des2, np.float32).reshape(len(des2), -1)
+        if not 0 < ratio <= 1:
+            raise ConfigError(f"MomentBA matcher ratio_test: expected in (0, 1], got {ratio_test}")
+        a = descriptor_array(des1, "MomentBA matcher des1")
+        b = descriptor_array(des2, "MomentBA matcher des2")
         empty = np.zeros(0, dtype=np.int64)
         if len(a) == 0 or len(b) < 2:
             return MatchResult(empty, empty, des1, des2, kps1, kps2)
+        if a.shape[1] != b.shape[1]:
+            raise ConfigError(f"MomentBA matcher: des1 has {a.shape[1]} columns and des2 {b.shape[1]}; descriptors "
+                              "of one tracker kind (ncc or learned) expected on both sides")
         d2 = np.maximum((a * a).sum(1)[:, None] + (b * b).sum(1)[None] - 2.0 * a @ b.T, 0.0)
         best2 = np.argpartition(d2, 1, axis=1)[:, :2]
         d_best = np.take_along_axis(d2, best2, 1)
@@ -205,11 +232,11 @@ class MomentBAFeatureTracker:
     # --- detection ------------------------------------------------------------------------------
     def detectAndCompute(self, frame, mask=None):
         """Keypoints of image ``frame`` (list of cv2.KeyPoint, octave 0, class_id = covariance row)
-        and descriptors (N, D) float32 unit rows; the covariances are recorded (`detection_for`)."""
+        and descriptors (N, D) float32 unit rows; the covariances are recorded (`detection_for`).
+        mask: optional (H, W), non-zero where keypoints are allowed."""
         image = frame
-        if mask is not None:
-            mask = np.asarray(mask) > 0
-        kps = self.similarity.detect(image, mask)
+        shape = image_shape(image, "MomentBA detectAndCompute image")
+        kps = self._detect(image, mask_array(mask, shape, "MomentBA detectAndCompute mask"))
         cov = np.zeros((0, 2, 2))
         score = np.zeros(0, np.float32)
         if len(kps):
@@ -220,6 +247,19 @@ class MomentBAFeatureTracker:
                      for i, (u, v, s) in enumerate(zip(kps[:, 0], kps[:, 1], score))]
         self._record(image, Detection(keypoints, cov))
         return keypoints, self.descriptors(image, kps)
+
+    def _detect(self, image, mask, limit=None) -> np.ndarray:
+        """SimilarityTracker's keypoints (N, 2) px, snapped to full-resolution texture peaks (see the
+        module docstring), at most ``limit`` (None: num_features), without duplicates."""
+        kps = self.similarity.detect(image, mask)
+        if len(kps):
+            texture = shi_tomasi_score(self.similarity.prepare(image).grey)
+            if mask is not None:
+                texture = np.where(mask, texture, -np.inf)
+            kps = snap_to_texture_peaks(texture, kps, SNAP_RADIUS)
+            _, first = np.unique(kps, axis=0, return_index=True)
+            kps = kps[np.sort(first)]
+        return kps if limit is None else kps[:limit]
 
     def descriptors(self, image, kps) -> np.ndarray:
         """(N, D) float32 unit-length descriptors at keypoints (N, 2) px of ``image``."""
@@ -251,14 +291,46 @@ class MomentBAFeatureTracker:
         return hit[1] if hit is not None and hit[0] is image else None
 
     # --- tracking (pyslam's visual-odometry path) -----------------------------------------------
-    def track(self, image_ref, image_cur, kps_ref, des_ref=None) -> TrackingResult:
-        """Track reference keypoints (N, 2) px into ``image_cur``; like pyslam's LK tracker the
-        result keeps only the tracked ones (kps_ref = kps_ref_matched, kps_cur = kps_cur_matched)."""
-        kps_ref = np.asarray(kps_ref, dtype=np.float64).reshape(-1, 2)
-        res = self.similarity.track(image_ref, image_cur, kps_ref)
-        idxs = np.flatnonzero(res.valid).astype(np.int64)
-        ref = kps_ref[idxs].astype(np.float32)
-        cur = res.kps[idxs].astype(np.float32)
-        return TrackingResult(kps_ref=ref, kps_cur=cur, des_ref=None, des_cur=None, idxs_ref=idxs,
-                              idxs_cur=np.arange(len(idxs), dtype=np.int64), kps_ref_matched=ref,
-                              kps_cur_matched=cur, cov_cur=res.cov[idxs])
+    def track(self, image_ref, image_cur, kps_ref, des_ref=None, mask_ref=None, mask_cur=None) -> TrackingResult:
+        """Track reference keypoints (N, 2) px into ``image_cur`` (pyslam's ``FeatureTracker.track``).
+
+        kps_ref / idxs_ref: all reference keypoints and the tracked ones; kps_cur: the tracked
+        positions (``kps_cur[:n]``, ``idxs_cur = arange(n)``) followed, when fewer than
+        ``num_features`` were tracked, by new detections in ``image_cur`` farther than a patch
+        (``keypoint_size`` px) from every track, so that a caller that tracks ``kps_cur`` next (pyslam's
+        ``main_vo.py``) keeps ``num_features`` points. mask_ref: reference keypoints outside it are
+        not tracked; mask_cur: tracks ending outside it are dropped and new points are detected only
+        inside it (both (H, W), non-zero = allowed, or None). des_cur: descriptors of kps_cur.
+        """
+        shape_ref = image_shape(image_ref, "MomentBA track image_ref")
+        shape_cur = image_shape(image_cur, "MomentBA track image_cur")
+        if shape_ref != shape_cur:
+            raise ConfigError(f"MomentBA track: image_ref is {shape_ref} and image_cur {shape_cur}; one camera expected")
+        kps_ref = keypoint_array(kps_ref, "MomentBA track kps_ref")
+        m_ref = mask_array(mask_ref, shape_ref, "MomentBA track mask_ref")
+        m_cur = mask_array(mask_cur, shape_cur, "MomentBA track mask_cur")
+        candidates = np.arange(len(kps_ref))
+        if m_ref is not None and len(kps_ref):
+            uv = np.clip(np.rint(kps_ref), 0, [shape_ref[1] - 1, shape_ref[0] - 1]).astype(int)
+            candidates = candidates[m_ref[uv[:, 1], uv[:, 0]]]
+        tracked = np.zeros((0, 2))
+        cov = np.zeros((0, 2, 2))
+        idxs = np.zeros(0, dtype=np.int64)
+        if len(candidates):
+            res = self.similarity.track(image_ref, image_cur, kps_ref[candidates])
+            ok = res.valid.copy()
+            if m_cur is not None:
+                uv = np.clip(np.rint(res.kps), 0, [shape_cur[1] - 1, shape_cur[0] - 1]).astype(int)
+                ok &= m_cur[uv[:, 1], uv[:, 0]]
+            idxs, tracked, cov = candidates[ok].astype(np.int64), res.kps[ok], res.cov[ok]
+        kps_cur = tracked
+        missing = self.num_features - len(tracked)
+        if missing > 0:
+            new = self._detect(image_cur, free_of(shape_cur, tracked, self.keypoint_size, m_cur), limit=missing)
+            kps_cur = np.concatenate([tracked, new.reshape(-1, 2)])
+        kps_cur = kps_cur.astype(np.float32)
+        ref = kps_ref.astype(np.float32)
+        return TrackingResult(kps_ref=ref, kps_cur=kps_cur, des_ref=des_ref,
+                              des_cur=self.descriptors(image_cur, kps_cur), idxs_ref=idxs,
+                              idxs_cur=np.arange(len(idxs), dtype=np.int64), kps_ref_matched=ref[idxs],
+                              kps_cur_matched=kps_cur[: len(idxs)], cov_cur=cov)
