@@ -43,3 +43,21 @@ def interrupt_when_written(proc, path: Path, rows: int, interrupt, timeout_s: fl
         if proc.poll() is None:
             proc.kill()
 
+
+
+def textured_folder(folder: Path, frames: int = 2, shift=(2, 1)) -> Path:
+    """An image-folder sequence (no labels, no ground truth) of 160x120 crops of a smooth random
+    texture, frame i shifted by i * shift (x, y) px, with its camera.yaml."""
+    import cv2
+    import numpy as np
+
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    sx, sy = shift
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (120 + frames * abs(sy) + 1, 160 + frames * abs(sx) + 1))
+                               .astype(np.float32), (0, 0), 2.0)
+    for i in range(frames):
+        crop = texture[i * abs(sy):i * abs(sy) + 120, i * abs(sx):i * abs(sx) + 160]
+        cv2.imwrite(str(folder / f"{i:06d}.png"), np.clip(crop, 0, 255).astype(np.uint8))
+    (folder / "camera.yaml").write_text("fx: 100\nfy: 100\ncx: 80\ncy: 60\nwidth: 160\nheight: 120\n")
+    return folder

@@ -8,6 +8,8 @@ import json
 import numpy as np
 import pytest
 
+from conftest import textured_folder
+
 from momentba_plugin.cli import main
 from momentba_plugin.commands.covstats import MIXED, patch_label
 
@@ -87,15 +89,7 @@ def test_covstats_corners_are_the_best_localised_and_edges_the_most_anisotropic(
 
 def test_covstats_ncc_frontend_and_unlabelled_sequences(tmp_path, capsys):
     """--frontend ncc selects the VO's ncc tracker; a sequence without labels gives one class "all"."""
-    import cv2
-
-    folder = tmp_path / "imgs"
-    folder.mkdir()
-    rng = np.random.default_rng(0)
-    texture = cv2.GaussianBlur(rng.uniform(0, 255, (140, 180)).astype(np.float32), (0, 0), 2.0)
-    for i in range(2):
-        cv2.imwrite(str(folder / f"{i:06d}.png"), np.clip(texture[i:i + 120, 2 * i:2 * i + 160], 0, 255).astype(np.uint8))
-    (folder / "camera.yaml").write_text("fx: 100\nfy: 100\ncx: 80\ncy: 60\nwidth: 160\nheight: 120\n")
+    folder = textured_folder(tmp_path / "imgs")
     table = _covstats([str(folder), "--frontend", "ncc", "--max-frames", "2", "--features", "80"], tmp_path / "o")
     assert set(table) == {"all"} and table["all"]["count"] > 20
     st = json.loads((tmp_path / "o" / "covstats.json").read_text())["settings"]

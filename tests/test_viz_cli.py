@@ -5,6 +5,8 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import textured_folder
+
 from momentba_plugin.cli import main
 
 SMALL_NCC = "frontend:\n  kind: ncc\n  num_features: 150\n"
@@ -51,13 +53,7 @@ def test_viz_frame_zero_is_tracked_from_frame_one_and_bad_frames_are_named(tmp_p
 
 
 def test_viz_colour_by_label_needs_labels(tmp_path, capsys):
-    folder = tmp_path / "imgs"
-    folder.mkdir()
-    rng = np.random.default_rng(0)
-    texture = cv2.GaussianBlur(rng.uniform(0, 255, (140, 180)).astype(np.float32), (0, 0), 2.0)
-    for i in range(2):
-        cv2.imwrite(str(folder / f"{i:06d}.png"), np.clip(texture[i:i + 120, i:i + 160], 0, 255).astype(np.uint8))
-    (folder / "camera.yaml").write_text("fx: 100\nfy: 100\ncx: 80\ncy: 60\nwidth: 160\nheight: 120\n")
+    folder = textured_folder(tmp_path / "imgs")
     assert main(["viz", "covariances", str(folder), "--frame", "1", "--frontend", "ncc", "--colour", "label",
                  "--out", str(tmp_path / "x.png")]) == 2
     assert "no texture labels" in capsys.readouterr().err
