@@ -4,7 +4,7 @@ PY      := .venv/bin/python
 STAMP   := .venv/.installed
 TORCH   := torch==2.13.0
 # extras installed into the venv (setup.cfg [options.extras_require])
-EXTRAS  := test,docs
+EXTRAS  := test,docs,distributed
 
 .PHONY: demo test test-slow venv clean api-docs results browser
 
