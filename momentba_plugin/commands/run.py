@@ -56,13 +56,19 @@ def run(args) -> int:
 def _accuracy(sequence, out, label: str, quiet: bool) -> None:
     """Print the RPE summary of the run in `out` against the sequence's ground truth and write
     out/trajectory.png."""
+    import sys
     from pathlib import Path
 
+    from momentba_plugin.errors import MomentBAError
     from momentba_plugin.evaluation.figures import trajectory_figure
     from momentba_plugin.vo.evaluation import evaluate_run
 
-    r = evaluate_run(sequence, out)
-    path = trajectory_figure(sequence, [(label, out)], Path(out) / "trajectory.png")
+    try:
+        r = evaluate_run(sequence, out)
+        path = trajectory_figure(sequence, [(label, out)], Path(out) / "trajectory.png")
+    except MomentBAError as exc:  # e.g. a trajectory without motion cannot be aligned: the run itself stands
+        print(f"RPE: not computed: {exc}", file=sys.stderr)
+        return
     if quiet:
         return
     tracked = f"{r['frames_tracked']}/{r['frames_total']} frames tracked"

@@ -23,9 +23,10 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
-#: how many labelled synthetic sequences (first ones) and frame pairs each the covariance statistics use
+#: how many labelled synthetic sequences (the first ones) and frame pairs of each the covariance statistics use
+#: (about 2000 valid tracks per front-end on three scenes: a few seconds)
 COVSTATS_SEQUENCES = 3
-COVSTATS_PAIRS = 2
+COVSTATS_PAIRS = 1
 
 STYLE = """
 body { font-family: sans-serif; margin: 2em auto; max-width: 1200px; color: #222; }
@@ -169,7 +170,7 @@ def _sequence_section(name: str, rows: list[dict], figures: Path) -> list[str]:
         sequence = load_sequence(rows[0]["sequence"])
     except MomentBAError as exc:
         return parts + [_note(f"{name}: cannot load {rows[0]['sequence']}: {exc}")]
-    if sequence.groundtruth is None:
+    if not sequence.groundtruth_valid.any():
         return parts + [_note(f"{name}: the sequence has no ground truth; no trajectory figure")]
     if not runs:
         return parts
@@ -229,7 +230,7 @@ def covariance_section(specs: list[str], frontends: list[str], figures: Path) ->
         s, st = r["samples"], r["settings"]
         parts.append(f"<h3>{kind} tracker</h3>")
         parts.append(f"<p>The VO's {kind} tracker and settings (tau {st['tau']:.4g}, sigma_w {st['sigma_w']:g} px, "
-                     f"{st['num_features']} features), frame pairs 0-1 .. {COVSTATS_PAIRS - 1}-{COVSTATS_PAIRS} of "
+                     f"{st['num_features']} features), the first {COVSTATS_PAIRS} frame pair(s) of "
                      f"{html.escape(', '.join(r['sequences']))}: {len(s)} valid tracks, {r['mixed']} on mixed-class "
                      "patches left out. Paper: only the range of the anisotropy medians (1.6–3.6) is known here; "
                      "n/a = not known.</p>")
