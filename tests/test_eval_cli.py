@@ -47,7 +47,7 @@ def test_bad_experiment_names_file_and_key(tmp_path, text, key):
 
 def test_bad_key_through_the_cli_exits_2(tmp_path, capsys):
     path = _write(tmp_path, "sequences: [{path: 'synthetic:room:5'}]\nmax_frame: 3\n", "bad_exp.yaml")
-    rc = main(["eval", str(path), "--out", str(tmp_path / "o"), "--quiet"])
+    rc = main(["eval", str(path), "--out", str(tmp_path / "o"), "--quiet", "--no-report"])
     err = capsys.readouterr().err
     assert rc == 2 and "bad_exp.yaml" in err and "max_frame" in err
 
@@ -64,7 +64,7 @@ def test_relative_paths_are_taken_from_the_experiment_folder(tmp_path):
 def test_missing_sequence_is_listed_and_skipped(tmp_path, capsys, caplog):
     path = _write(tmp_path, f"sequences: [{{path: '{SEQ}'}}, {{path: nowhere, name: gone}}]\n"
                             "vo_config: {frontend: {num_features: 120}}\ncovariances: [constant]\nmax_frames: 8\n")
-    assert main(["eval", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 0
+    assert main(["eval", str(path), "--out", str(tmp_path / "o"), "--quiet", "--no-report"]) == 0
     captured = capsys.readouterr()
     assert "'gone' not found at " + str(tmp_path / "nowhere") in caplog.text
     data = json.loads((tmp_path / "o" / "results.json").read_text())
@@ -75,7 +75,7 @@ def test_missing_sequence_is_listed_and_skipped(tmp_path, capsys, caplog):
 
 def test_only_missing_sequences_is_a_dataset_error_before_any_run(tmp_path, capsys):
     path = _write(tmp_path, "sequences: [{path: nowhere}, {path: nor_here}]\n")
-    rc = main(["eval", str(path), "--out", str(tmp_path / "o"), "--quiet"])
+    rc = main(["eval", str(path), "--out", str(tmp_path / "o"), "--quiet", "--no-report"])
     assert rc == 2 and "none of the 2 sequences exists" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
     with pytest.raises(DatasetError):
@@ -86,7 +86,7 @@ def test_only_missing_sequences_is_a_dataset_error_before_any_run(tmp_path, caps
 def test_malformed_sequence_is_a_dataset_error_before_any_run(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     path = _write(tmp_path, f"sequences: [{{path: '{SEQ}'}}, {{path: empty}}]\n")
-    rc = main(["eval", str(path), "--out", str(tmp_path / "o"), "--quiet"])
+    rc = main(["eval", str(path), "--out", str(tmp_path / "o"), "--quiet", "--no-report"])
     assert rc == 2 and "empty" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 
@@ -97,7 +97,7 @@ def two_jobs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("eval")
     path = _write(tmp, EXPERIMENT)
     out = tmp / "out"
-    assert main(["eval", str(path), "--out", str(out), "--quiet"]) == 0
+    assert main(["eval", str(path), "--out", str(out), "--quiet", "--no-report"]) == 0
     return path, out
 
 
@@ -131,14 +131,14 @@ def test_resume_skips_finished_runs_and_force_reruns(two_jobs, capsys):
     path, out = two_jobs
     run_json = out / "tiny_hospital" / "ncc_constant" / "run.json"
     before = {p: p.stat().st_mtime_ns for p in out.glob("*/*/run.json")}
-    assert main(["eval", str(path), "--out", str(out), "--quiet"]) == 0
+    assert main(["eval", str(path), "--out", str(out), "--quiet", "--no-report"]) == 0
     rows = json.loads((out / "results.json").read_text())["rows"]
     assert all(r["reused"] for r in rows)
     assert {p: p.stat().st_mtime_ns for p in out.glob("*/*/run.json")} == before
     # an unfinished run is run again; the finished one is kept
     data = json.loads(run_json.read_text())
     run_json.write_text(json.dumps({**data, "status": "interrupted"}))
-    assert main(["eval", str(path), "--out", str(out), "--quiet"]) == 0
+    assert main(["eval", str(path), "--out", str(out), "--quiet", "--no-report"]) == 0
     rows = json.loads((out / "results.json").read_text())["rows"]
     assert [r["reused"] for r in rows] == [False, True]
     assert json.loads(run_json.read_text())["status"] == "finished"
@@ -154,7 +154,7 @@ def test_changed_vo_settings_are_not_reused(two_jobs, tmp_path):
 
 def test_two_workers_give_the_numbers_of_one(two_jobs, tmp_path):
     path, out = two_jobs
-    assert main(["eval", str(path), "--out", str(tmp_path / "w2"), "--workers", "2", "--quiet"]) == 0
+    assert main(["eval", str(path), "--out", str(tmp_path / "w2"), "--workers", "2", "--quiet", "--no-report"]) == 0
     one = json.loads((out / "results.json").read_text())["rows"]
     two = json.loads((tmp_path / "w2" / "results.json").read_text())["rows"]
     assert [(r["frontend"], r["covariance"]) for r in two] == [(r["frontend"], r["covariance"]) for r in one]
@@ -201,7 +201,7 @@ def test_repeats_plan_seeds_and_folders(tmp_path):
 
 def test_dry_run_prints_the_matrix_and_runs_nothing(tmp_path, capsys):
     path = _write(tmp_path, f"sequences: [{{path: '{SEQ}', name: S}}, {{path: absent, name: A}}]\nrepeats: 2\n")
-    assert main(["eval", str(path), "--out", str(tmp_path / "o"), "--dry-run", "--quiet"]) == 0
+    assert main(["eval", str(path), "--out", str(tmp_path / "o"), "--dry-run", "--quiet", "--no-report"]) == 0
     out = capsys.readouterr().out
     assert out.count("| S | ncc ") == 4 and out.count("| run |") == 4
     assert out.count("skip: sequence missing") == 4 and "8 jobs over 2 sequences (1 missing); 4 to run." in out
@@ -212,7 +212,7 @@ def test_repeats_are_run_scored_and_summarised(tmp_path):
     path = _write(tmp_path, EXPERIMENT.replace("covariances: [constant, anisotropic]", "covariances: [anisotropic]")
                   + "repeats: 2\n")
     out = tmp_path / "o"
-    assert main(["eval", str(path), "--out", str(out), "--quiet"]) == 0
+    assert main(["eval", str(path), "--out", str(out), "--quiet", "--no-report"]) == 0
     data = json.loads((out / "results.json").read_text())
     assert [(r["repeat"], r["seed"]) for r in data["rows"]] == [(0, 0), (1, 1)]
     for r in data["rows"]:
@@ -222,3 +222,24 @@ def test_repeats_are_run_scored_and_summarised(tmp_path):
     values = [r["r_rel"] for r in data["rows"]]
     assert cell["runs"] == 2 and cell["mean"]["r_rel"] == pytest.approx(sum(values) / 2)
     assert cell["std"]["r_rel"] == pytest.approx(abs(values[0] - values[1]) / 2 ** 0.5)
+
+
+def test_report_gets_the_long_form_rows_and_the_markdown_tables(two_jobs, monkeypatch, capsys):
+    import momentba_plugin.evaluation.report as report
+
+    path, out = two_jobs
+    seen = {}
+
+    def fake_write_report(out_dir, rows, tables):
+        seen.update(out_dir=out_dir, rows=rows, tables=tables)
+        return out_dir / "report.html"
+
+    monkeypatch.setattr(report, "write_report", fake_write_report)
+    assert main(["eval", str(path), "--out", str(out), "--quiet"]) == 0
+    assert seen["out_dir"] == out and f"report: {out / 'report.html'}" in capsys.readouterr().out
+    keys = {"run_dir", "sequence", "sequence_name", "method", "frontend", "covariance", "repeat", "t_rel", "r_rel",
+            "frames_tracked", "frames_total"}
+    assert len(seen["rows"]) == 2 and all(keys <= set(r) for r in seen["rows"])
+    assert all((Path(r["run_dir"]) / "trajectory.txt").is_file() for r in seen["rows"])
+    assert list(seen["tables"]) == ["RPE per sequence (paper layout)", "Frames tracked", "anisotropic vs constant"]
+    assert seen["tables"]["Frames tracked"].startswith("| Method | tiny hospital |")

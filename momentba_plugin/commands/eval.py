@@ -1,5 +1,6 @@
 """`momentba eval CONFIG --out DIR [--workers N | --backend pool|ray [--address A]] [--root DIR]
-[--repeats N] [--dry-run] [--force]`: run an experiment and write its tables.
+[--repeats N] [--rotation-unit deg|rad] [--dry-run] [--force] [--no-report]`: run an experiment and
+write its tables and report.
 
 CONFIG is an experiment YAML (see `momentba_plugin.evaluation.experiment`; presets in
 eval/experiments/: euroc.yaml, tartanair_hard.yaml, kitti.yaml, kitti_ablation.yaml, whose dataset
@@ -32,16 +33,7 @@ def add_arguments(parser):
                         help="r_rel in deg/frame (default, the paper's) or rad/frame")
     parser.add_argument("--dry-run", action="store_true", help="print the job matrix and exit")
     parser.add_argument("--force", action="store_true", help="re-run finished run folders too")
-
-
-def _write_report(out: Path, rows: list, tables: dict):
-    """OUT/report.html through evaluation.report (None while that module is not in the tree)."""
-    report = Path(__file__).resolve().parents[1] / "evaluation" / "report.py"
-    if not report.is_file():
-        return None
-    from momentba_plugin.evaluation.report import write_report
-
-    return write_report(out, rows, tables)
+    parser.add_argument("--no-report", action="store_true", help="write the tables only, not report.html")
 
 
 def run(args) -> int:
@@ -63,8 +55,9 @@ def run(args) -> int:
     rows = run_experiment(exp, args.out, backend=args.backend, workers=args.workers, address=args.address,
                           force=args.force, quiet=args.quiet)
     rows, tables = write_results(rows, exp, args.out)
-    report = _write_report(Path(args.out), rows, tables)
     print(markdown_document(tables))
-    if report is not None:
-        print(f"\nreport: {report}")
+    if not args.no_report:
+        from momentba_plugin.evaluation.report import write_report
+
+        print(f"\nreport: {write_report(Path(args.out), rows, tables)}")
     return 0 if all(r["status"] == "finished" for r in rows) else 130
