@@ -6,7 +6,7 @@ TORCH   := torch==2.13.0
 # extras installed into the venv (setup.cfg [options.extras_require])
 EXTRAS  := test,docs,distributed
 
-.PHONY: demo test test-slow venv clean api-docs results browser
+.PHONY: demo test test-slow test-pyslam venv clean api-docs results browser
 
 venv: $(STAMP)
 
@@ -35,6 +35,21 @@ test: $(STAMP)
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
+
+# the adapters inside the real pyslam (8a7b88b): build it from ../shared/pyslam into a per-machine cache
+# outside the clone (PYSLAM_HOME overrides; about 19 min on 2 cores the first time, then a re-run skips
+# what is built), run the adapter tests on its modules and short end-to-end runs on the shared KITTI clip
+PYSLAM_HOME ?= $(HOME)/.cache/momentba/pyslam-8a7b88b
+PYSLAM_KIT  ?= ../shared/pyslam
+PYSLAM_DATA ?= $(or $(MOMENTBA_DATA),../shared/data)
+IN_PYSLAM   := . $(PYSLAM_HOME)/env.sh && MOMENTBA_REQUIRE_PYSLAM=1
+test-pyslam:
+	PYSLAM_HOME=$(PYSLAM_HOME) bash $(PYSLAM_KIT)/build.sh $(CURDIR)
+	$(PYSLAM_HOME)/venv/bin/python -m pip install --quiet -c $(PYSLAM_HOME)/constraints.txt pytest hypothesis
+	bash -c '$(IN_PYSLAM) python -m pytest -q -p no:cacheprovider tests/test_pyslam_real.py \
+	  tests/test_pyslam_adapter_install.py tests/test_pyslam_adapter_tracker.py tests/test_pyslam_adapter_ba.py'
+	bash -c '$(IN_PYSLAM) python eval/pyslam_e2e.py --dataset $(PYSLAM_DATA)/kitti_odometry \
+	  --out build/pyslam_e2e --frontends orb2 ncc learned --num-features 1000'
 
 # API reference from the docstrings (pdoc, the docs extra) into build/api/ (git-ignored)
 api-docs: $(STAMP)
