@@ -39,6 +39,7 @@ def test_covstats_json_layout_markdown_and_histograms(boxes_stats):
         if row["count"]:
             assert row["trace"]["q1"] <= row["trace"]["median"] <= row["trace"]["q3"]
     assert (out / "covstats_histograms.png").stat().st_size > 10_000
+    assert (out / "covstats_calibration.png").stat().st_size > 10_000  # the scene has depth + poses
     saved = json.loads((out / "covstats.json").read_text())
     assert saved["classes"] == table and saved["mixed_excluded"] > 0
     md = (out / "covstats.md").read_text().splitlines()
@@ -97,6 +98,7 @@ def test_covstats_ncc_frontend_and_unlabelled_sequences(tmp_path, capsys):
     assert main(["covstats", str(folder), "--frontend", "ncc", "--max-frames", "2", "--features", "80", "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "ncc tracker" in text and "stand-in" not in text and "1.6–3.6" in text
+    assert "error vs predicted sigma: no true positions" in text and not (tmp_path / "o" / "covstats_calibration.png").exists()
 
 
 def test_covstats_rejects_a_non_similarity_frontend(tmp_path, capsys):
