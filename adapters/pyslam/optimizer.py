@@ -34,6 +34,7 @@ Stereo observations (``kps_ur[idx] >= 0``) are not supported: the adapters are m
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from contextlib import nullcontext
 from dataclasses import dataclass
 
@@ -69,12 +70,15 @@ class PyslamContext:
 
 
 _context: PyslamContext | None = None
+#: how often each replacement ran since `configure` (what a run report shows to prove the patch took effect)
+CALLS: Counter = Counter()
 
 
 def configure(feature_shared, max_outliers_ratio: float = 0.9) -> None:
     """Point the replacements at pyslam's shared feature state (done by `install`)."""
     global _context
     _context = PyslamContext(feature_shared, float(max_outliers_ratio))
+    CALLS.clear()
 
 
 def reset() -> None:
@@ -220,6 +224,7 @@ def local_bundle_adjustment(keyframes, points, keyframes_ref=None, fixed_points=
 
     Returns (mean_squared_error, ratio_bad_observations).
     """
+    CALLS["local_bundle_adjustment"] += 1
     keyframes_ref = [] if keyframes_ref is None else keyframes_ref
     prob = _gather_local(keyframes, points, keyframes_ref)
     if _is_set(abort_flag) or _is_set(mp_abort_flag):
@@ -267,6 +272,7 @@ def pose_optimization(frame, verbose=False, rounds=10):
 
     Returns (mean_squared_error, is_ok, num_valid_points).
     """
+    CALLS["pose_optimization"] += 1
     points = frame.points
     idxs = np.array([i for i, p in enumerate(points) if p is not None], dtype=np.int64)
     lock = getattr(points[idxs[0]], "global_lock", None) if idxs.size else None

@@ -1,0 +1,146 @@
+"""The adapters inside the real pyslam (commit 8a7b88b, built by ``make test-pyslam`` from
+../shared/pyslam): install() on pyslam's own modules, a real Frame / KeyFrame carrying the
+covariances, and pyslam's main_vo.py path (VisualOdometryEducational) driven by our ``track``.
+
+Skipped where pyslam is not importable (``make test`` in the project's venv); ``make
+test-pyslam`` sets MOMENTBA_REQUIRE_PYSLAM=1, which turns that skip into a failure. The reference
+for the VO test is KITTI's ground truth (the shared clip).
+"""
+import importlib.util
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import data_path
+
+if importlib.util.find_spec("pyslam") is None:
+    if os.environ.get("MOMENTBA_REQUIRE_PYSLAM") == "1":
+        raise RuntimeError("MOMENTBA_REQUIRE_PYSLAM=1 but pyslam is not importable: source $PYSLAM_HOME/env.sh")
+    pytest.skip("pyslam is not importable here (make test-pyslam builds it and runs these)", allow_module_level=True)
+
+import adapters.pyslam as adapter  # noqa: E402
+from adapters.pyslam import optimizer  # noqa: E402
+from adapters.pyslam.tracker import MomentBAFeatureTracker  # noqa: E402
+
+KITTI = "kitti_odometry"
+
+
+@pytest.fixture
+def installed(monkeypatch):
+    monkeypatch.setenv("PYSLAM_USE_CPP", "false")
+    adapter.install()
+    yield
+    adapter.uninstall()
+
+
+@pytest.fixture(scope="module")
+def kitti():
+    from momentba_plugin.io import load_sequence
+
+    return load_sequence(data_path(KITTI))
+
+
+def pyslam_camera(seq, tmp_path):
+    """pyslam's PinholeCamera from the launcher's config files for this sequence."""
+    import argparse
+
+    from adapters.pyslam.run import write_pyslam_config
+    from pyslam.config import Config
+    from pyslam.slam import PinholeCamera
+
+    args = argparse.Namespace(dataset=seq.root, num_features=500)
+    path = write_pyslam_config(seq, args, tmp_path, len(seq), {})
+    root = os.path.dirname(os.path.dirname(importlib.util.find_spec("pyslam").origin))
+    return PinholeCamera(Config(str(path), root_folder=root))
+
+
+def test_install_patches_the_real_modules_and_uninstall_restores(monkeypatch):
+    monkeypatch.setenv("PYSLAM_USE_CPP", "false")
+    import pyslam.config  # noqa: F401  (first, as install() does)
+    import pyslam.slam.optimizer_g2o as opt
+    import pyslam.slam.relocalizer as relocalizer
+    from pyslam.local_features import feature_tracker
+    from pyslam.local_features.feature_tracker_configs import FeatureTrackerConfigs
+
+    originals = opt.local_bundle_adjustment, opt.pose_optimization, relocalizer.pose_optimization
+    adapter.install()
+    try:
+        assert opt.local_bundle_adjustment is optimizer.local_bundle_adjustment
+        assert opt.local_bundle_adjustment_parallel is optimizer.local_bundle_adjustment_parallel
+        assert opt.pose_optimization is optimizer.pose_optimization
+        assert relocalizer.pose_optimization is optimizer.pose_optimization  # bound at import there
+        config = FeatureTrackerConfigs.get_config_from_name("MOMENTBA_NCC")
+        tracker = feature_tracker.feature_tracker_factory(**dict(config, num_features=50))
+        assert isinstance(tracker, MomentBAFeatureTracker)
+        orb = feature_tracker.feature_tracker_factory(**FeatureTrackerConfigs.ORB2)  # other configs: pyslam's
+        assert not isinstance(orb, MomentBAFeatureTracker)
+    finally:
+        adapter.uninstall()
+    assert (opt.local_bundle_adjustment, opt.pose_optimization, relocalizer.pose_optimization) == originals
+    assert not hasattr(FeatureTrackerConfigs, "MOMENTBA_NCC")
+
+
+def test_real_frame_and_keyframe_carry_covariances(installed, kitti, tmp_path):
+    from pyslam.local_features.feature_tracker import feature_tracker_factory
+    from pyslam.local_features.feature_tracker_configs import FeatureTrackerConfigs
+    from pyslam.slam import Frame, KeyFrame
+    from pyslam.slam.feature_tracker_shared import FeatureTrackerShared
+
+    camera = pyslam_camera(kitti, tmp_path)
+    tracker = feature_tracker_factory(**dict(FeatureTrackerConfigs.MOMENTBA_NCC, num_features=300))
+    FeatureTrackerShared.set_feature_tracker(tracker, force=True)
+    # what tracking.py prints before matching (crashed on a plain string before)
+    assert FeatureTrackerShared.feature_matcher.matcher_type.name == "MOMENTBA"
+    img = cv2.imread(kitti.image_paths[0])  # pyslam's reader: BGR colour
+    frame = Frame(camera, img, img_id=0)
+    n = len(frame.kps)
+    assert 200 < n <= 300 and frame.kps_cov.shape == frame.kps_info.shape == (n, 2, 2)
+    assert np.isfinite(frame.kps_info).all()
+    np.testing.assert_allclose(frame.kps_info @ frame.kps_cov, np.broadcast_to(np.eye(2), (n, 2, 2)), atol=1e-8)
+    kf = KeyFrame(frame, img)
+    assert kf.kps_cov is frame.kps_cov and kf.kps_info is frame.kps_info
+    info = optimizer.observation_information(kf, np.arange(n))
+    np.testing.assert_array_equal(info, frame.kps_info)
+
+
+class KittiScale:
+    """The part of pyslam's GroundTruth that VisualOdometryEducational reads (type, and the pose and
+    absolute scale of a frame), from the sequence's T_wc."""
+
+    type = "kitti"
+
+    def __init__(self, T_wc):
+        self.T_wc = T_wc
+
+    def getTimestampPoseAndAbsoluteScale(self, i):
+        from scipy.spatial.transform import Rotation
+
+        t = self.T_wc[i, :3, 3]
+        qx, qy, qz, qw = Rotation.from_matrix(self.T_wc[i, :3, :3]).as_quat()
+        scale = np.linalg.norm(t - self.T_wc[i - 1, :3, 3]) if i > 0 else 1.0
+        return 0.1 * i, t[0], t[1], t[2], qx, qy, qz, qw, scale
+
+
+def test_main_vo_path_keeps_its_points_and_follows_the_car(installed, kitti, tmp_path):
+    """pyslam's VisualOdometryEducational tracks the kps_cur it is given back and re-detects only
+    for LK: our track() keeps num_features points, and with ground-truth scale the estimated camera
+    centre after 15 frames is within 10% of the distance driven (KITTI ground truth)."""
+    from pyslam.local_features.feature_tracker import feature_tracker_factory
+    from pyslam.local_features.feature_tracker_configs import FeatureTrackerConfigs
+    from pyslam.slam.visual_odometry import VisualOdometryEducational
+
+    camera = pyslam_camera(kitti, tmp_path)
+    n_features, frames = 400, 15
+    tracker = feature_tracker_factory(**dict(FeatureTrackerConfigs.MOMENTBA_NCC, num_features=n_features))
+    vo = VisualOdometryEducational(camera, KittiScale(kitti.groundtruth), tracker)
+    counts = []
+    for i in range(frames):
+        img = cv2.imread(kitti.image_paths[i], cv2.IMREAD_GRAYSCALE)
+        vo.track(img, None, None, i, 0.1 * i)
+        counts.append(len(vo.kps_ref))
+    assert min(counts[1:]) >= 0.9 * n_features  # the points do not run out (592 -> 11 before)
+    driven = kitti.groundtruth[frames - 1, :3, 3] - kitti.groundtruth[0, :3, 3]
+    estimated = np.asarray(vo.cur_t).ravel()
+    assert np.linalg.norm(estimated - driven) < 0.1 * np.linalg.norm(driven)
