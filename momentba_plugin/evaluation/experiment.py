@@ -40,7 +40,7 @@ import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from momentba_plugin.errors import ConfigError
+from momentba_plugin.errors import ConfigError, DatasetError
 from momentba_plugin.vo.config import COVARIANCES, FRONTENDS, VOConfig, config_from_dict, load_config
 
 KEYS = ("root", "sequences", "frontends", "covariances", "references", "vo_config", "max_frames", "delta",
@@ -230,8 +230,6 @@ def _root(data: dict, override, source: str, base: Path | None) -> Path | None:
     else:
         return base
     if not root.is_dir():
-        from momentba_plugin.errors import DatasetError
-
         raise DatasetError(f"{what}: dataset root {root} is not a folder")
     return root.resolve()
 

@@ -123,12 +123,14 @@ def _policy_notes(summary: Summary, min_tracked_fraction: float, missing) -> lis
                      f"left out: {', '.join(left)}.")
     elif not summary.common:
         notes.append("Avg: no sequence was tracked completely by every method.")
-    for (m, s), cell in summary.cells.items():
-        if not cell.complete:
-            why = "; ".join(f"repeat {r['repeat']}: {r['excluded']}" for r in cell.runs if r["excluded"])
-            notes.append(f"† {s}, {m}: {cell.valid_runs} of {len(cell.runs)} runs valid ({why}); "
-                         f"a run counts when it finished and tracked ≥ {100 * min_tracked_fraction:.0f} % "
-                         f"of the frames; the value shown is over the valid runs (scored runs when none).")
+    incomplete = [(key, cell) for key, cell in summary.cells.items() if not cell.complete]
+    if incomplete:
+        notes.append(f"† incomplete cell, not ranked: a run counts when it finished and tracked ≥ "
+                     f"{100 * min_tracked_fraction:.0f} % of the frames; the value shown is over the valid runs "
+                     f"(over the scored runs when none is valid).")
+    for (m, s), cell in incomplete:
+        why = "; ".join(f"repeat {r['repeat']}: {r['excluded']}" for r in cell.runs if r["excluded"])
+        notes.append(f"† {s}, {m}: {cell.valid_runs} of {len(cell.runs)} runs valid ({why}).")
     if missing:
         notes.append("Not found under the dataset root, skipped: " + ", ".join(f"{s.name} ({s.path})" for s in missing) + ".")
     return notes
