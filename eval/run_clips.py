@@ -1,4 +1,4 @@
-"""The README results table: `momentba run` on the shared clips and a synthetic sequence, for each
+"""The shared-clips table (docs/results.md): `momentba run` on the shared clips and a synthetic sequence, for each
 front-end and covariance mode, scored with the project's RPE (delta 1, Sim(3)); the OpenCV
 two-view reference (`momentba_plugin.evaluation.reference`, GT step length) as a row beside them.
 A command-line front for `momentba_plugin.evaluation` (what `momentba eval` runs;

@@ -1,4 +1,4 @@
-# mapping.pipelined_ba off: the README's shared clips (KITTI S1, TartanAir P000), ncc + learned,
+# mapping.pipelined_ba off: the shared clips (KITTI S1, TartanAir P000), ncc + learned,
 # constant + anisotropic, side by side with pipelined_shared_clips_on.yaml
 #   momentba eval eval/experiments/pipelined_shared_clips_off.yaml --out eval_out/pipelined_shared_clips_off --workers 2
 sequences:

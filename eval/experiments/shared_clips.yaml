@@ -1,4 +1,4 @@
-# The README's shared-clips table:
+# The shared-clips table of docs/results.md (make results):
 #   momentba eval eval/experiments/shared_clips.yaml --out eval_out/shared_clips --workers 2
 # Paths are relative to this file (the shared data sits beside the project at ../shared/data).
 sequences:

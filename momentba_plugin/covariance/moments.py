@@ -16,8 +16,8 @@ Evaluation, in passes over the (N, H, W) maps (besides the argmax of the peak st
      (B_y (N, 3, H) @ E, then @ B_x^T), the cheaper order for MKL on CPU.
 Without autograd (and when neither the entropy nor P is asked for) passes 1-4 run on blocks of
 `CHUNK_CELLS` cells (77 41x41 maps, 0.5 MB in float32) in one reused buffer, so passes 2-4 read the
-L2 cache instead of memory (1000 NCC maps, one thread: 3.12 -> 2.95 ms for the whole step, README
-"Covariances"; a modest gain, as the passes are not only memory-bound). Each g is normalised to 1
+L2 cache instead of memory (1000 NCC maps, one thread: 3.12 -> 2.95 ms for the whole step, an
+early measurement; a modest gain, as the passes are not only memory-bound). Each g is normalised to 1
 at the grid point nearest mu (exact, it cancels) so a mu outside the map does not underflow. Rare
 maps (NaN, empty, possibly flat) are handled on the side, never in the main passes.
 

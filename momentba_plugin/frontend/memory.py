@@ -5,7 +5,7 @@ exp buffers), most of them larger than glibc's mmap threshold. glibc returns suc
 kernel on free, so the next step's arrays fault fresh zeroed pages back in: about 4,600 page faults
 per 1000-keypoint ncc step. The final 41x41 NCC maps of 1000 keypoints took 21.5 ms of CPU instead
 of 13 ms on their own; inside a whole track step the gain is smaller (about 5% CPU for ncc, as
-glibc's own adaptive threshold catches part of it; README "Front-end"). Raising the mmap and trim
+glibc's own adaptive threshold catches part of it; docs/frontend-and-training.md). Raising the mmap and trim
 thresholds makes those blocks come from, and go back to, the heap, which is reused warm.
 
 The setting is process-wide and only changes when memory goes back to the kernel: up to

@@ -73,7 +73,7 @@ class DescriptorNet(nn.Module):
         bf16: run the 3x3 convolutions at 1/2 and 1/4 resolution in bfloat16 (CPU autocast; oneDNN
         accumulates in float32), the fuse layer and the heads in float32. About 2x faster for those
         layers where the CPU has AMX (`bf16_is_fast`); features differ from float32 by about 0.2%
-        (relative norm), unit descriptors by a cosine above 0.9999; tracking accuracy in README "Front-end"."""
+        (relative norm), unit descriptors by a cosine above 0.9999; tracking accuracy in docs/frontend-and-training.md."""
         x = _normalise(torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32))[None, None])[0, 0].numpy()
         conv = self.full[0]
         first = np.empty((conv.out_channels,) + x.shape, np.float32)
