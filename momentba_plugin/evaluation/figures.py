@@ -100,24 +100,29 @@ def plot_trajectories(gt, estimates, path, title: str = "") -> Path:
 
 
 def _run_trajectories(runs):
-    """[(label, T_wc, frame indices)] of runs [(label, run folder)]."""
+    """([(label, T_wc, frame indices)], the most frames any run covered (run.json frames_total)) of
+    runs [(label, run folder)]."""
     from momentba_plugin.vo.evaluation import load_run
 
-    out = []
+    out, covered = [], 0
     for label, run_dir in runs:
-        _, T, idx = load_run(run_dir)
+        data, T, idx = load_run(run_dir)
         out.append((label, T, idx))
-    return out
+        covered = max(covered, int(data.get("frames_total", 0)))
+    return out, covered
 
 
 def trajectory_figure(sequence, runs, path, title: str | None = None) -> Path:
     """`plot_trajectories` of runs [(label, run folder with trajectory.txt and run.json)] of a
-    sequence with ground truth (DatasetError otherwise)."""
+    sequence with ground truth (DatasetError otherwise); the ground truth is drawn over the frames
+    the runs covered (a run with --max-frames N: the first N)."""
     from momentba_plugin.errors import DatasetError
 
     if sequence.groundtruth is None:
         raise DatasetError(f"sequence '{sequence.name}': no ground truth to draw the trajectories against")
-    return plot_trajectories(sequence.groundtruth, _run_trajectories(runs), path,
+    estimates, covered = _run_trajectories(runs)
+    gt = sequence.groundtruth[:covered] if covered else sequence.groundtruth
+    return plot_trajectories(gt, estimates, path,
                              title if title is not None else f"{sequence.name}: Sim(3)-aligned, top view")
 
 
@@ -160,7 +165,7 @@ def r_rel_figure(sequence, runs, path, title: str | None = None) -> Path:
 
     if sequence.groundtruth is None:
         raise DatasetError(f"sequence '{sequence.name}': no ground truth for r_rel per frame")
-    return plot_r_rel_per_frame(sequence.groundtruth, _run_trajectories(runs), path,
+    return plot_r_rel_per_frame(sequence.groundtruth, _run_trajectories(runs)[0], path,
                                 title if title is not None else f"{sequence.name}: r_rel per frame")
 
 
