@@ -141,3 +141,14 @@ def test_report_in_a_headless_browser(report, tmp_path):
     img = cv2.imread(str(shot))
     assert img is not None and img.shape[:2] == (2400, 1280)
     assert img.std() > 20 and (img.min(axis=2) < 200).mean() > 0.02  # text, tables and figures, not a blank page
+
+
+def test_report_names_what_it_cannot_draw(tmp_path):
+    """A run folder without run.json and a sequence that does not load are reported on the page."""
+    rows = [{"run_dir": str(tmp_path / "never_ran"), "sequence": str(tmp_path / "no_such_sequence"),
+             "sequence_name": "gone", "method": "ncc constant", "frontend": "ncc", "covariance": "constant",
+             "repeat": 0, "t_rel": None, "r_rel": None, "frames_tracked": 0, "frames_total": 0}]
+    page = write_report(tmp_path / "out", rows, {"t": "| a |\n|---|\n| 1 |"}, covariance_statistics=False).read_text()
+    notes = re.findall(r'<p class="note">([^<]*)</p>', page)
+    assert len(notes) == 2 and "no run.json" in notes[0] and "cannot load" in notes[1]
+    assert "<img" not in page and page.count("<table>") == 2
