@@ -6,7 +6,7 @@ TORCH   := torch==2.13.0
 # extras installed into the venv (setup.cfg [options.extras_require])
 EXTRAS  := test,docs,distributed
 
-.PHONY: demo test test-slow test-pyslam venv clean api-docs results browser
+.PHONY: demo test test-slow test-isa test-pyslam venv clean api-docs results browser
 
 venv: $(STAMP)
 
@@ -35,6 +35,14 @@ test: $(STAMP)
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
+
+# the numerics-sensitive tests (marker `numerics`) again on the code paths of a CPU without AVX2 on
+# this one: oneDNN limited to SSE4.1, torch's own kernels and MKL without AVX, the compiled covariance
+# kernel's SSE2 instance; then on the torch path instead of that kernel
+ISA_LOW := ONEDNN_MAX_CPU_ISA=SSE41 ATEN_CPU_CAPABILITY=default MKL_ENABLE_INSTRUCTIONS=SSE4_2 MOMENTBA_FASTPATH_ISA=sse2
+test-isa: $(STAMP)
+	env $(ISA_LOW) $(PY) -m pytest -q -p no:cacheprovider -m "numerics and not slow"
+	env MOMENTBA_NO_FASTPATH=1 $(PY) -m pytest -q -p no:cacheprovider -m "numerics and not slow"
 
 # the adapters inside the real pyslam (8a7b88b): build it from ../shared/pyslam into a per-machine cache
 # outside the clone (PYSLAM_HOME overrides; about 19 min on 2 cores the first time, then a re-run skips

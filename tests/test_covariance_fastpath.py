@@ -15,7 +15,8 @@ from momentba_plugin.covariance.model import make_covariance
 from momentba_plugin.covariance.peak import subpixel_peak
 from momentba_plugin.errors import ConfigError
 
-pytestmark = pytest.mark.skipif(not fastpath.built(), reason="compiled covariance kernel not built (pip install -e .)")
+pytestmark = [pytest.mark.skipif(not fastpath.built(), reason="compiled covariance kernel not built (pip install -e .)"),
+              pytest.mark.numerics]
 
 OPTS = dict(tau=0.02, sigma_w=15.0, eig_min=0.01, eig_max=400.0)
 #: px^2. The atol allows for the torch reference's own float32 error: its closed-form eigenvalue clamp

@@ -12,6 +12,8 @@ from momentba_plugin.frontend import SimilarityTracker, load_network
 
 from test_frontend import inside, shifted_pair
 
+pytestmark = pytest.mark.numerics  # float32 convolutions: make test-isa re-runs them on SSE-only code paths
+
 
 @pytest.fixture(scope="module")
 def tracker():
