@@ -76,6 +76,7 @@ def test_covstats_uses_the_vo_tracker_and_settings(boxes_stats):
             assert table[name]["trace"]["median"] == pytest.approx(np.median(trace[label == k]), rel=1e-6)
 
 
+@pytest.mark.numerics
 def test_covstats_corners_are_the_best_localised_and_edges_the_most_anisotropic(boxes_stats):
     """Geometry of the texture classes: a corner pins the match in both directions (smallest tr Σ),
     an edge only across itself (largest λmax/λmin, here by a factor of 2 at least; measured 8-9x for
