@@ -226,7 +226,7 @@ def test_bad_arguments_raise_config_errors():
     tracker = SimilarityTracker("ncc")
     a, b = shifted_pair((0, 0))
     with pytest.raises(ConfigError, match="ref_kps"):
-        tracker.track(a, b, np.array([[np.nan, 1.0]]))
+        tracker.track(a, b, np.array([["1", "2"]]))
     with pytest.raises(ConfigError, match="predicted"):
         tracker.track(a, b, np.zeros((3, 2)) + 50, predicted=np.zeros((2, 2)))
     with pytest.raises(ConfigError, match="front-end"):

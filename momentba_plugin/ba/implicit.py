@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from momentba_plugin import checks
 from momentba_plugin.ba import jacobians as jac
 from momentba_plugin.ba.lm import BAResult, _State, solve_ba
 from momentba_plugin.ba.problem import build_problem
@@ -160,6 +161,9 @@ class _ImplicitBA(torch.autograd.Function):
                              fixed_points=opts["fixed_points"], huber=opts["huber"], invalid_info=opts["invalid_info"])
         state = _State(prob, ~res.rejected & prob.valid)
         T, X = res.T_cw, res.points
+        if state.free_cams.size == 0 and state.free_pts.size == 0:   # nothing the observations move
+            spec["report"].backward_ok, spec["report"].weak_points = True, np.zeros(0, dtype=np.int64)
+            return zero
         gT = np.zeros_like(T) if grad_T is None else grad_T.detach().cpu().double().numpy()
         gP = np.zeros_like(X) if grad_P is None else grad_P.detach().cpu().double().numpy()
         bc = twist_gradient(gT[state.free_cams], T[state.free_cams])
@@ -268,11 +272,15 @@ def ba_layer(T_cw, points, cam_idx, pt_idx, uv, info, K, *, fixed=(0, 1), fixed_
     """
     if hessian not in ("gauss_newton", "exact"):
         raise SolverError(f"hessian: expected 'gauss_newton' or 'exact', got {hessian!r}")
-    uv = torch.as_tensor(uv)
-    info = torch.as_tensor(info)
-    spec = dict(T_cw=_numpy(T_cw), points=_numpy(points), cam=_numpy(cam_idx).astype(np.int64),
-                pt=_numpy(pt_idx).astype(np.int64), K=_numpy(K),
-                options=dict(fixed=tuple(np.atleast_1d(_numpy(fixed)).astype(int).tolist()) if fixed is not None else (),
+    point_rtol = checks.number(point_rtol, "point_rtol", error=SolverError, minimum=0.0, maximum=1.0)
+    max_condition = checks.number(max_condition, "max_condition", error=SolverError, minimum=1.0, allow_inf=True)
+    if report is not None and not isinstance(report, BALayerReport):
+        raise SolverError(f"report: expected a BALayerReport or None, got {type(report).__name__}")
+    # dtype and shape here (tensors are kept for autograd); values, indices and poses in solve_ba
+    uv = checks.real_tensor(uv, "uv", (2,), error=SolverError, finite=False)
+    info = checks.real_tensor(info, "info", (2, 2), error=SolverError, finite=False)
+    spec = dict(T_cw=_numpy(T_cw), points=_numpy(points), cam=_numpy(cam_idx), pt=_numpy(pt_idx), K=_numpy(K),
+                options=dict(fixed=_numpy(fixed) if fixed is not None else (),
                              fixed_points=fixed_points, huber=huber, max_iters=max_iters,
                              reject_outliers=reject_outliers, invalid_info="raise", ftol=ftol),
                 hessian=hessian, strict=strict, report=report if report is not None else BALayerReport(),

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from momentba_plugin import checks
 from momentba_plugin.ba import jacobians as jac
 from momentba_plugin.ba.problem import MIN_DEPTH, Problem, build_problem
 from momentba_plugin.ba.schur import ReducedSystem, Structure, assemble_gauss_newton, damping_diagonals
@@ -249,7 +250,10 @@ def solve_ba(T_cw, points, cam_idx, pt_idx, uv, info, K, *, fixed=(0,), fixed_po
                          huber=huber, invalid_info=invalid_info)
     if robust_hessian not in ("exact", "irls"):
         raise SolverError(f"robust_hessian: expected 'exact' or 'irls', got {robust_hessian!r}")
-    cfg = LMSettings(max_iters=int(max_iters), ftol=ftol, xtol=xtol, gtol=gtol, lambda_init=lambda_init,
+    tol = {name: checks.number(value, name, error=SolverError, minimum=0.0)
+           for name, value in (("ftol", ftol), ("xtol", xtol), ("gtol", gtol))}
+    cfg = LMSettings(max_iters=checks.integer(max_iters, "max_iters", error=SolverError), **tol,
+                     lambda_init=checks.number(lambda_init, "lambda_init", error=SolverError, minimum=0.0, strict=True),
                      robust_hessian=robust_hessian)
     notes = []
     if prob.behind.any():
@@ -287,6 +291,8 @@ def solve_ba(T_cw, points, cam_idx, pt_idx, uv, info, K, *, fixed=(0,), fixed_po
         # a fixed iteration budget (ORB-SLAM-style local BA) ends here by design: the result's
         # `converged` and `status` carry it, the log only at debug level
         log.debug("solve_ba: %s", status)
+    if not (np.isfinite(T).all() and np.isfinite(X).all()):   # never returned silently (not seen in any test)
+        raise SolverError(f"solve_ba: the solution is not finite ({status}); the problem is degenerate")
     return BAResult(T_cw=T, points=X, cost_initial=cost0, cost_final=cost_final, iterations=iters, inliers=inliers,
                     rejected=~active, time_s=time.perf_counter() - t0, converged=converged, status=status,
                     message="; ".join(notes), pose_cov=cov, cost_history=history)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from momentba_plugin import checks
 from momentba_plugin.ba import jacobians as jac
 from momentba_plugin.ba.problem import MIN_DEPTH, build_problem
 from momentba_plugin.errors import SolverError
@@ -90,14 +91,19 @@ def solve_pose(T_cw, points_w, uv, info, K, *, huber=5.991, rounds=4, iters_per_
     Returns a `PoseResult`; with fewer than 3 usable observations a SolverError (6 unknowns).
     """
     t0 = time.perf_counter()
-    T0 = np.asarray(T_cw, dtype=np.float64)
+    T0 = checks.as_real(T_cw, "T_cw", error=SolverError)
     if T0.shape != (4, 4):
         raise SolverError(f"T_cw: expected one 4x4 pose, got shape {T0.shape}")
-    n = np.asarray(uv).shape[0] if np.ndim(uv) == 2 else -1
-    prob = build_problem(T0[None], points_w, np.zeros(max(n, 0), dtype=np.int64), np.arange(max(n, 0)), uv, info, K,
+    rounds = checks.integer(rounds, "rounds", error=SolverError, minimum=1)
+    iters_per_round = checks.integer(iters_per_round, "iters_per_round", error=SolverError, minimum=1)
+    uv = checks.real_array(uv, "uv", (2,), error=SolverError, item="observations", what="undistorted px, u = column")
+    n = len(uv)
+    points_w = checks.real_array(points_w, "points_w", (3,), error=SolverError, item="points",
+                                 what="world frame, m, one per row of uv")
+    if len(points_w) != n:
+        raise SolverError(f"points_w: expected one point per observation ({n} rows, as uv), got {len(points_w)}")
+    prob = build_problem(T0[None], points_w, np.zeros(n, dtype=np.int64), np.arange(n), uv, info, K,
                          fixed=(), huber=huber, invalid_info=invalid_info)
-    if prob.points.shape[0] != prob.uv.shape[0]:
-        raise SolverError(f"points_w: expected one point per observation ({prob.uv.shape[0]}), got {prob.points.shape[0]}")
     usable = prob.valid
     if usable.sum() < 3:
         raise SolverError(f"solve_pose: {int(usable.sum())} usable observations (valid information, in front of "
@@ -128,5 +134,7 @@ def solve_pose(T_cw, points_w, uv, info, K, *, huber=5.991, rounds=4, iters_per_
     else:
         cost = 0.0
         msg += "; no inliers left"
+    if not np.isfinite(T).all():   # never returned silently (not seen in any test)
+        raise SolverError("solve_pose: the solution is not finite; the observations are degenerate")
     return PoseResult(T_cw=T, inliers=inliers, cost=cost, iterations=total, n_inliers=int(inliers.sum()),
                       time_s=time.perf_counter() - t0, message=msg, cov=cov)

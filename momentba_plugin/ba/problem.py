@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from momentba_plugin import checks
 from momentba_plugin.errors import SolverError
 
 #: Observations whose camera-frame depth is at most this (metres) cannot be projected.
@@ -41,9 +42,21 @@ def whitening_factors(info: np.ndarray):
     return U, ok
 
 
+def _info_problems(W: np.ndarray, bad: np.ndarray) -> str:
+    """What is wrong with the rejected 2x2 blocks, per kind: 'NaN or inf at observations [..]; ...'."""
+    Wb = W[bad]
+    finite = np.isfinite(Wb).all(axis=(1, 2))
+    with np.errstate(invalid="ignore"):
+        symmetric = finite & (np.abs(Wb[:, 0, 1] - Wb[:, 1, 0]) <= 1e-9 * np.abs(Wb).sum(axis=(1, 2)))
+    rows = np.flatnonzero(bad)
+    parts = [(~finite, "NaN or inf"), (finite & ~symmetric, "not symmetric"), (symmetric, "not positive definite")]
+    return "; ".join(f"{text} at observations {checks.row_list(np.isin(np.arange(len(W)), rows[m]))}"
+                     for m, text in parts if m.any())
+
+
 def as_intrinsics(K) -> np.ndarray:
     """(fx, fy, cx, cy) as float64; accepts a 4-sequence or a 3x3 camera matrix."""
-    K = np.asarray(K, dtype=np.float64)
+    K = checks.as_real(K, "K", error=SolverError)
     if K.shape == (3, 3):
         K = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
     if K.shape != (4,) or not np.isfinite(K).all() or K[0] <= 0 or K[1] <= 0:
@@ -52,19 +65,18 @@ def as_intrinsics(K) -> np.ndarray:
 
 
 def _index_set(values, n: int, name: str) -> np.ndarray:
-    """Boolean mask of length n from a sequence of indices (or None = empty)."""
+    """Boolean mask of length n from a sequence of indices or a bool mask (None = empty)."""
     mask = np.zeros(n, dtype=bool)
     if values is None:
         return mask
-    idx = np.asarray(list(values) if not isinstance(values, np.ndarray) else values)
+    if isinstance(values, range):
+        values = list(values)
+    idx = np.asarray(values) if not (isinstance(values, (list, tuple)) and len(values) == 0) else np.zeros(0, np.int64)
     if idx.dtype == bool:
         if idx.shape != (n,):
             raise SolverError(f"{name}: boolean mask must have shape ({n},), got {idx.shape}")
         return idx.copy()
-    idx = idx.astype(np.int64).ravel()
-    if idx.size and (idx.min() < 0 or idx.max() >= n):
-        raise SolverError(f"{name}: indices must lie in [0, {n}), got min {idx.min()} max {idx.max()}")
-    mask[idx] = True
+    mask[checks.index_array(idx.ravel() if idx.ndim == 0 else idx, name, n, error=SolverError)] = True
     return mask
 
 
@@ -92,16 +104,6 @@ class Problem:
     behind: np.ndarray
 
 
-def _array(x, shape_tail: tuple, name: str, dtype=np.float64) -> np.ndarray:
-    try:
-        a = np.asarray(x, dtype=dtype)
-    except (TypeError, ValueError) as exc:
-        raise SolverError(f"{name}: cannot convert to a {np.dtype(dtype).name} array ({exc})") from None
-    if a.ndim != 1 + len(shape_tail) or a.shape[1:] != shape_tail:
-        raise SolverError(f"{name}: expected shape (N, {', '.join(map(str, shape_tail))}), got {a.shape}")
-    return a
-
-
 def build_problem(T_cw, points, cam_idx, pt_idx, uv, info, K, *, fixed=(0,), fixed_points=None,
                   huber=5.991, invalid_info="raise") -> Problem:
     """Check every input and return a `Problem`.
@@ -110,50 +112,30 @@ def build_problem(T_cw, points, cam_idx, pt_idx, uv, info, K, *, fixed=(0,), fix
     outliers). Observations behind a camera at the start are always rejected (flagged), not raised.
     ``huber`` is the threshold on e^2 (px^2 after whitening, chi^2 units); None or inf disables it.
     """
-    T = _array(T_cw, (4, 4), "T_cw")
-    X = _array(points, (3,), "points")
+    T = checks.rigid_transforms(T_cw, "T_cw", error=SolverError)
     if T.shape[0] == 0:
         raise SolverError("T_cw: expected at least one camera, got shape (0, 4, 4)")
-    if not np.isfinite(T).all():
-        raise SolverError(f"T_cw: non-finite entries in poses {np.unique(np.nonzero(~np.isfinite(T))[0])[:10].tolist()}")
-    if not np.isfinite(X).all():
-        bad = np.unique(np.nonzero(~np.isfinite(X))[0])
-        raise SolverError(f"points: non-finite coordinates (points at infinity?) at indices {bad[:10].tolist()}"
-                          f"{' ...' if bad.size > 10 else ''}; give finite points or drop them")
-    R = T[:, :3, :3]
-    orth = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2))
-    if (orth > 1e-6).any() or (np.linalg.det(R) < 0).any():
-        raise SolverError(f"T_cw: rotations not orthonormal with det +1 at poses {np.nonzero(orth > 1e-6)[0][:10].tolist()}")
-    cam = np.asarray(cam_idx).astype(np.int64, copy=False).ravel()
-    pt = np.asarray(pt_idx).astype(np.int64, copy=False).ravel()
-    uvs = _array(uv, (2,), "uv")
-    W = _array(info, (2, 2), "info")
+    X = checks.real_array(points, "points", (3,), error=SolverError, item="points",
+                           what="world frame, m; points at infinity cannot be used")
+    uvs = checks.real_array(uv, "uv", (2,), error=SolverError, item="observations", what="undistorted px, u = column")
     n_obs = uvs.shape[0]
-    for name, arr in (("cam_idx", cam), ("pt_idx", pt), ("info", W)):
-        if arr.shape[0] != n_obs:
-            raise SolverError(f"{name}: expected {n_obs} entries (one per row of uv), got {arr.shape[0]}")
-    if n_obs and (cam.min() < 0 or cam.max() >= T.shape[0]):
-        raise SolverError(f"cam_idx: values must lie in [0, {T.shape[0]}), got [{cam.min()}, {cam.max()}]")
-    if n_obs and (pt.min() < 0 or pt.max() >= X.shape[0]):
-        raise SolverError(f"pt_idx: values must lie in [0, {X.shape[0]}), got [{pt.min()}, {pt.max()}]")
-    if not np.isfinite(uvs).all():
-        raise SolverError(f"uv: non-finite pixel coordinates at observations {np.nonzero(~np.isfinite(uvs).all(1))[0][:10].tolist()}")
+    cam = checks.index_array(cam_idx, "cam_idx", T.shape[0], error=SolverError, n=n_obs)
+    pt = checks.index_array(pt_idx, "pt_idx", X.shape[0], error=SolverError, n=n_obs)
+    W = checks.real_array(info, "info", (2, 2), error=SolverError, n=n_obs, finite=False)   # NaN: see below
     Kv = as_intrinsics(K)
-    if huber is None or not np.isfinite(huber):
+    if huber is None:
         k = np.inf
-    elif huber <= 0:
-        raise SolverError(f"huber: expected a positive chi^2 threshold (e.g. 5.991) or None, got {huber}")
     else:
-        k = float(np.sqrt(huber))
+        k = float(np.sqrt(checks.number(huber, "huber (a chi^2 threshold such as 5.991, or None)", error=SolverError,
+                                        minimum=0.0, strict=True, allow_inf=True)))
     U, ok = whitening_factors(W)
     bad_info = ~ok
-    if bad_info.any() and invalid_info == "raise":
-        idx = np.nonzero(bad_info)[0]
-        raise SolverError(f"info: {idx.size} information matrices are non-finite, non-symmetric or not positive "
-                          f"definite (observations {idx[:10].tolist()}{' ...' if idx.size > 10 else ''}); "
-                          "expected SPD 2x2 blocks W = Sigma^-1 in px^-2 (or pass invalid_info='reject')")
     if invalid_info not in ("raise", "reject"):
         raise SolverError(f"invalid_info: expected 'raise' or 'reject', got {invalid_info!r}")
+    if bad_info.any() and invalid_info == "raise":
+        raise SolverError(f"info: {int(bad_info.sum())} of {n_obs} information matrices are unusable ({_info_problems(W, bad_info)}); "
+                          "expected symmetric positive definite 2x2 blocks W = Sigma^-1 in px^-2 "
+                          "(or pass invalid_info='reject' to drop those observations)")
     depth = np.einsum("oj,oj->o", T[cam, 2, :3], X[pt]) + T[cam, 2, 3]
     behind = depth <= MIN_DEPTH
     return Problem(T_cw=T.copy(), points=X.copy(), cam=cam, pt=pt, uv=uvs, U=U, K=Kv,

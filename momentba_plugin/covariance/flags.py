@@ -16,9 +16,11 @@ class CovFlag(enum.IntFlag):
     BORDER_PEAK = 16  #: the argmax lies on the map edge or next to a masked cell: no sub-pixel fit,
     #: and the true peak may lie outside the search window
     CLAMPED_MAX = 32  #: the largest eigenvalue was clamped to eig_max (the spread is at least that)
+    INPUT = 64  #: set by the tracker: the row's keypoint or search centre was not finite (or beyond
+    #: +-1e6 px), so it was not tracked: valid False, kps NaN, Sigma = eig_max * I
 
     #: flags that replace the covariance by eig_max * I
-    UNINFORMATIVE = FLAT | NAN | EMPTY | UNDERFLOW
+    UNINFORMATIVE = FLAT | NAN | EMPTY | UNDERFLOW | INPUT
 
 
 def describe(flags: int) -> str:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from momentba_plugin import checks
 from momentba_plugin.errors import ConfigError
 
 #: smallest side (px) a front-end accepts; below it no 3x3 neighbourhood / patch fits.
@@ -54,15 +55,8 @@ def _as_float(img: np.ndarray, name: str) -> np.ndarray:
     raise ConfigError(f"{name}: unsupported dtype {img.dtype} (expected uint8, uint16, bool or float)")
 
 
-def check_points(name: str, pts, n: int | None = None) -> np.ndarray:
+def check_points(name: str, pts, n: int | None = None, finite: bool = True) -> np.ndarray:
     """Pixel positions (N, 2) float64 (x = column, y = row, px); an empty input is a valid (0, 2).
-    ConfigError naming `name` for a wrong shape (or a count other than n) and for NaN/inf."""
-    arr = np.asarray(pts, dtype=np.float64)
-    if arr.size == 0 and n in (None, 0):
-        return np.zeros((0, 2))
-    if arr.ndim != 2 or arr.shape[1] != 2 or (n is not None and arr.shape[0] != n):
-        want = f"({n}, 2)" if n is not None else "(N, 2)"
-        raise ConfigError(f"{name}: expected shape {want} (x = column, y = row, px), got {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ConfigError(f"{name}: contains NaN or infinite coordinates")
-    return arr
+    ConfigError naming `name` for a wrong dtype or shape (or a count other than n), and for NaN/inf
+    unless ``finite`` is False."""
+    return checks.real_array(pts, name, (2,), error=ConfigError, n=n, finite=finite, what="x = column, y = row, px")

@@ -227,7 +227,11 @@ class SimilarityTracker:
 
     # --- tracking -------------------------------------------------------------------------------
     def track(self, ref_image, cur_image, ref_kps, predicted=None) -> TrackResult:
-        """Track ref_kps (N, 2) px from ref_image into cur_image; predicted: optional (N, 2) search centres."""
+        """Track ref_kps (N, 2) px from ref_image into cur_image; predicted: optional (N, 2) search centres.
+
+        A wrong dtype or shape is a ConfigError. A row whose keypoint or search centre is NaN, inf or
+        beyond +-MAX_COORDINATE px is not tracked and comes back with valid False, kps NaN, flags
+        CovFlag.INPUT (the other rows are unaffected)."""
         with _torch_threads(self.options.threads):
             return self._track(ref_image, cur_image, ref_kps, predicted)
 
@@ -245,11 +249,15 @@ class SimilarityTracker:
         ref = self.prepare(ref_image, "ref_image")
         cur = self.prepare(cur_image, "cur_image")
         lap("prepare")
-        kps = check_points("ref_kps", ref_kps)
-        centres = kps.copy() if predicted is None else check_points("predicted", predicted, len(kps))
+        kps = check_points("ref_kps", ref_kps, finite=False)
+        centres = kps.copy() if predicted is None else check_points("predicted", predicted, len(kps), finite=False)
         size = 2 * opt.search_radius + 1
         if len(kps) == 0:
             return TrackResult.empty(size)
+        bad_input = ~((np.abs(kps) <= MAX_COORDINATE) & (np.abs(centres) <= MAX_COORDINATE)).all(axis=1)  # NaN too
+        if bad_input.any():  # tracked from a harmless stand-in position, then marked (see _mark_bad_input)
+            kps = np.where(bad_input[:, None], 0.0, kps)
+            centres = np.where(bad_input[:, None], 0.0, centres)
         levels = min(self.backend.num_levels(ref.features), self.backend.num_levels(cur.features))
         for level in range(levels - 1, 0, -1):
             centres = self._refine_centres(ref, cur, level, kps, centres)
@@ -285,6 +293,8 @@ class SimilarityTracker:
         score = np.nan_to_num(score, nan=-1.0, posinf=-1.0, neginf=-1.0)
         response = resp.masked_fill_(~valid, 0.0).numpy()  # resp is this call's own tensor
         result = TrackResult(matched, ok, cov.Sigma.double().numpy(), response, score, origin, flags, fb_error)
+        if bad_input.any():
+            _mark_bad_input(result, bad_input, self.options.eig_max)
         lap("finish")
         return result
 
@@ -343,6 +353,24 @@ class SimilarityTracker:
         back = np.rint(start) + mu.double().numpy() - R
         err = np.linalg.norm(back - kps, axis=1)
         return np.where(np.isfinite(err) & np.isfinite(peak.numpy()), err, np.inf)
+
+#: |coordinate| (px) beyond which a keypoint or search centre counts as bad input (no image is that
+#: large, and rounding it to a pixel index would overflow)
+MAX_COORDINATE = 1e6
+
+
+def _mark_bad_input(result: TrackResult, bad: np.ndarray, eig_max: float) -> None:
+    """Rows whose ref_kps or predicted entry was not finite (or beyond MAX_COORDINATE): not tracked.
+    valid False, kps NaN, cov eig_max * I, response 0, score -1, origin 0, fb_error inf, CovFlag.INPUT."""
+    result.valid[bad] = False
+    result.kps[bad] = np.nan
+    result.cov[bad] = eig_max * np.eye(2)
+    result.response[bad] = 0.0
+    result.score[bad] = -1.0
+    result.origin[bad] = 0
+    result.fb_error[bad] = np.inf
+    result.flags[bad] = int(CovFlag.INPUT)
+
 
 @contextmanager
 def _torch_threads(n: int):

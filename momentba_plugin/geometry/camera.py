@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from momentba_plugin import checks
 from momentba_plugin.errors import ConfigError, GeometryError
 
 MODELS = ("none", "radtan", "equidistant")
@@ -405,12 +406,7 @@ class PinholeCamera:
 
 def _check_points(a, k: int, name: str) -> np.ndarray:
     """``a`` as a finite float64 (N, k) array; GeometryError naming ``name`` otherwise."""
-    p = np.asarray(a, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != k:
-        raise GeometryError(f"{name}: expected an (N, {k}) array, got shape {p.shape}")
-    if not np.all(np.isfinite(p)):
-        raise GeometryError(f"{name}: {int(np.sum(~np.all(np.isfinite(p), axis=1)))} row(s) are not finite")
-    return p
+    return checks.real_array(a, name, (k,), error=GeometryError)
 
 
 def _raise_unconverged(converged: np.ndarray, uv: np.ndarray, what: str) -> None:
