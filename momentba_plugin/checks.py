@@ -74,11 +74,17 @@ def real_array(x, name: str, tail: tuple = (), *, error, n: int | None = None, f
         want = ", ".join([str(n) if n is not None else "N"] + [str(t) for t in tail])
         unit = f" ({what})" if what else ""
         raise error(f"{name}: expected shape ({want}{',' if not tail else ''}){unit}, got {a.shape}")
-    if finite:
+    if finite and not all_finite(a):
         bad = nonfinite_rows(a)
-        if bad.any():
-            raise error(f"{name}: {int(bad.sum())} of {len(a)} {item} are not finite (NaN or inf): {item} {row_list(bad)}")
+        raise error(f"{name}: {int(bad.sum())} of {len(a)} {item} are not finite (NaN or inf): {item} {row_list(bad)}")
     return a
+
+
+def all_finite(a: np.ndarray) -> bool:
+    """No NaN or inf in a float array: one summing pass without a temporary (a finite sum proves it;
+    an infinite or NaN one -- or an overflow of huge finite values -- is settled by isfinite)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return math.isfinite(float(np.add.reduce(a, axis=None))) or bool(np.isfinite(a).all())
 
 
 def nonfinite_rows(a: np.ndarray) -> np.ndarray:
@@ -156,15 +162,20 @@ def rigid_transforms(x, name: str, *, error) -> np.ndarray:
     row (0, 0, 0, 1), each within POSE_TOL; messages name the poses."""
     T = real_array(x, name, (4, 4), error=error, item="poses")
     R = T[:, :3, :3]
-    orth = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2), initial=0.0)
-    bad = (orth > POSE_TOL) | (np.linalg.det(R) <= 0)
+    D = R @ np.swapaxes(R, 1, 2)
+    D[:, _DIAG, _DIAG] -= 1.0                                             # R R^T - I
+    bad = (np.abs(D).max(axis=(1, 2), initial=0.0) > POSE_TOL) | (np.linalg.det(R) <= 0)   # det -1: a reflection
     if bad.any():
         raise error(f"{name}: rotation block not orthonormal with det +1 (tolerance {POSE_TOL:g}) at poses "
                     f"{row_list(bad)}")
-    bottom = np.abs(T[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1, initial=0.0) > POSE_TOL
+    bottom = np.abs(T[:, 3] - _LAST_ROW).max(axis=1, initial=0.0) > POSE_TOL
     if bottom.any():
         raise error(f"{name}: last row must be (0, 0, 0, 1) at poses {row_list(bottom)}")
     return T
+
+
+_DIAG = np.arange(3)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
 
 
 def real_tensor(x, name: str, tail: tuple = (), *, error, like=None, n: int | None = None, finite: bool = True):
