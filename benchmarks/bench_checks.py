@@ -75,8 +75,10 @@ def main():
     pose_in = (pose_pb.T_true[2], pose_pb.points_true[pose_pb.pt_idx[m]], pose_pb.uv[m], pose_pb.info[m])
     n = int(m.sum())
 
-    def pose_checks():
-        checks.rigid_transforms(pose_in[0][None], "T_cw", error=SolverError)
+    def pose_checks():  # solve_pose's own (pose, counts, uv, points), then build_problem's
+        checks.as_real(pose_in[0], "T_cw", error=SolverError)
+        checks.integer(4, "rounds", error=SolverError, minimum=1)
+        checks.integer(10, "iters_per_round", error=SolverError, minimum=1)
         checks.real_array(pose_in[2], "uv", (2,), error=SolverError)
         checks.real_array(pose_in[1], "points_w", (3,), error=SolverError)
         ba_checks(pose_in[0][None], pose_in[1], np.zeros(n, np.int64), np.arange(n), pose_in[2], pose_in[3], ())
