@@ -49,6 +49,7 @@ def test_covstats_json_layout_markdown_and_histograms(boxes_stats):
         assert cells[3] == "n/a" and cells[6] == "1.6–3.6" and cells[8] == "n/a"
 
 
+@pytest.mark.numerics
 def test_covstats_uses_the_vo_tracker_and_settings(boxes_stats):
     """The settings are the VO's (VOConfig's front-end, learned, and its calibration), and the per-class
     medians are those of the VO's tracker output (`track` of the VO-built tracker, valid tracks) on the
@@ -73,7 +74,9 @@ def test_covstats_uses_the_vo_tracker_and_settings(boxes_stats):
     for k, name in enumerate(("flat", "corner", "edge", "repetitive")):
         assert table[name]["count"] == int((label == k).sum())
         if table[name]["count"]:
-            assert table[name]["trace"]["median"] == pytest.approx(np.median(trace[label == k]), rel=1e-6)
+            # rel 1e-4: float32 traces of the same tracks computed in another batch (1.4e-6 apart
+            # under make test-isa's settings, 0 with AVX2); a wrong tau or calibration moves it far more
+            assert table[name]["trace"]["median"] == pytest.approx(np.median(trace[label == k]), rel=1e-4)
 
 
 @pytest.mark.numerics
