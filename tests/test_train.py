@@ -103,7 +103,8 @@ def test_render_pair_points_show_the_same_content_under_real_motion(small_render
 def test_moment_nll_of_a_gaussian_response_is_the_closed_form():
     """Logits = log of a Gaussian N(c, S0) over the window: the moment covariance is the product of
     it with the sigma_w window, (S0^-1 + I / sigma_w^2)^-1, and the NLL of a truth t is
-    (t - c)^T Sigma^-1 (t - c) + log det Sigma."""
+    1/2 (t - c)^T Sigma^-1 (t - c) + 1/2 log det Sigma; the same with sigma_w and eig_min given as
+    (learnable) tensors."""
     from momentba_plugin.train.descriptors import moment_nll
     cfg = TrainConfig()
     S0 = np.array([[4.0, 1.5], [1.5, 2.0]])
@@ -114,13 +115,18 @@ def test_moment_nll_of_a_gaussian_response_is_the_closed_form():
     z = torch.from_numpy(np.stack([logits, logits]))
     valid = torch.ones(z.shape, dtype=torch.bool)
     truth = np.array([[21.0, 18.5], [17.0, 23.0]])
-    got = moment_nll(z, valid, truth, np.array([True, True]), cfg).item()
+    settings = dict(sigma_w=cfg.sigma_w, eig_min=cfg.eig_min, eig_max=cfg.eig_max)
+    got = moment_nll(z, valid, truth, np.array([True, True]), **settings).item()
     Sigma = np.linalg.inv(np.linalg.inv(S0) + np.eye(2) / cfg.sigma_w ** 2)
     e = truth - c
-    want = np.mean(np.einsum("ni,ij,nj->n", e, np.linalg.inv(Sigma), e)) + np.log(np.linalg.det(Sigma))
+    want = 0.5 * (np.mean(np.einsum("ni,ij,nj->n", e, np.linalg.inv(Sigma), e)) + np.log(np.linalg.det(Sigma)))
     assert got == pytest.approx(want, rel=1e-3)
-    only_first = moment_nll(z, valid, truth, np.array([True, False]), cfg).item()
-    assert only_first == pytest.approx(e[0] @ np.linalg.inv(Sigma) @ e[0] + np.log(np.linalg.det(Sigma)), rel=1e-3)
+    only_first = moment_nll(z, valid, truth, np.array([True, False]), **settings).item()
+    assert only_first == pytest.approx(0.5 * (e[0] @ np.linalg.inv(Sigma) @ e[0] + np.log(np.linalg.det(Sigma))),
+                                       rel=1e-3)
+    as_tensors = moment_nll(z, valid, truth, np.array([True, True]), sigma_w=torch.tensor(cfg.sigma_w),
+                            eig_min=torch.tensor(cfg.eig_min), eig_max=cfg.eig_max).item()
+    assert as_tensors == pytest.approx(want, rel=1e-3)
 
 
 def test_moment_nll_gradient_reaches_the_network_and_tau_and_training_lowers_it():

@@ -1,8 +1,9 @@
 """`momentba train descriptors|pose --out DIR [--steps N] [--seed S] [--resume] [--short] [--config YAML] [--weights DIR]`
 
-descriptors: trains the learned tracker's network on synthetic pairs (never on the evaluation
-clips), then calibrates the softmax temperature tau on held-out synthetic pairs (NEES ~ 2) and
-writes DIR/descriptor_net.pt, DIR/descriptor_net.yaml (network, tau, training config) and
+descriptors: trains the learned tracker's network on synthetic pairs and, where the config names
+`real_images`, on homography pairs of real frames (never on the evaluation clips), from scratch or
+from `init_weights`, then calibrates the softmax temperature tau on held-out synthetic pairs (NEES ~ 2;
+or ships the tau learned by the moment NLL, `tau_from: nll`) and writes DIR/descriptor_net.pt, DIR/descriptor_net.yaml (network, tau, training config) and
 DIR/training_log.txt. Copy those three files into momentba_plugin/weights/ to ship them.
 
 pose: fine-tunes trained weights (--weights DIR, default the shipped ones) through the
@@ -19,7 +20,8 @@ log = logging.getLogger(__name__)
 
 def add_arguments(parser):
     parser.add_argument("what", choices=["descriptors", "pose"],
-                        help="descriptors: train the network from scratch; pose: fine-tune it through the BA")
+                        help="descriptors: train the network (from scratch, or from the config's init_weights); "
+                             "pose: fine-tune it through the BA")
     parser.add_argument("--out", required=True, help="output folder (checkpoints, weights, config, log)")
     parser.add_argument("--steps", type=int, default=None,
                         help="optimiser steps (descriptors: default 3000, 150 with --short; pose: 150, 3 with --short)")
@@ -28,7 +30,8 @@ def add_arguments(parser):
     parser.add_argument("--short", action="store_true", help="a 1-2 minute run (tests, smoke checks)")
     parser.add_argument("--config", default=None,
                         help="YAML of TrainConfig (descriptors) or PoseTuningConfig (pose) fields overriding the defaults")
-    parser.add_argument("--weights", default=None, help="pose: folder with the weights to fine-tune (default: the shipped ones)")
+    parser.add_argument("--weights", default=None, help="pose: folder with the weights to fine-tune (default: the shipped ones); "
+                             "descriptors: weights to start from (init_weights; default: random init)")
 
 
 def run(args) -> int:
@@ -45,7 +48,7 @@ def run(args) -> int:
     if args.what == "pose":
         return _run_pose(args, overrides)
     if args.weights is not None:
-        raise ConfigError("--weights: only for `momentba train pose` (descriptors trains from scratch)")
+        overrides["init_weights"] = args.weights
     return _run_descriptors(args, overrides)
 
 
@@ -76,8 +79,12 @@ def _run_descriptors(args, overrides) -> int:
 
     pairs = 8 if args.short else 48
     tau, report = calibrate_tau(model.net, seed=cfg.seed + 10_000, pairs=pairs, progress=progress)
-    write_config(args.out, cfg, tau, {"calibration": report})
-    log.info("wrote %s (tau = %.4f, held-out NEES %.2f)", args.out, tau, report["nees_mean"])
+    trained = model.covariance_settings()
+    if cfg.tau_from == "nll":
+        tau = trained["tau"]
+    write_config(args.out, cfg, tau, {"calibration": report, "covariance_as_trained": trained})
+    log.info("wrote %s (tau = %.4f from %s; NEES-fit tau on held-out procedural pairs %.4f, NEES %.2f there)",
+             args.out, tau, cfg.tau_from, report["tau_nees"], report["nees_mean"])
     return 0
 
 

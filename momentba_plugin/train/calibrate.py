@@ -56,7 +56,7 @@ def calibrate_tau(net, *, seed: int, pairs: int = 48, progress=False):
     fit = fit_tau(samples, lambda t: make_covariance("anisotropic", tau=t, sigma_w=opt.sigma_w, eig_min=opt.eig_min,
                                                     eig_max=opt.eig_max), inlier_px=INLIER_PX, bounds=(0.002, 0.5))
     err = np.linalg.norm(np.nan_to_num(fit.errors, nan=np.inf), axis=1)
-    report = {"pairs": pairs, "tracks": int(len(err)), "inlier_px": INLIER_PX,
+    report = {"tau_nees": float(fit.tau), "pairs": pairs, "tracks": int(len(err)), "inlier_px": INLIER_PX,
               "inlier_fraction": float(np.mean(err <= INLIER_PX)),
               "within_1px": float(np.mean(err <= 1.0)), "median_error_px": float(np.median(err)),
               "nees_mean": fit.summary["nees_mean"], "fraction_in_95": fit.summary["fraction_in_95"],

@@ -1,6 +1,8 @@
 """Self-supervised training of the learned tracker's network (`momentba train descriptors`).
 
-Each step draws a batch of pairs with exact correspondences: with probability `pair_fraction` a true
+Each step draws a batch of pairs with exact correspondences: with probability `real_fraction` a
+homography pair of a real frame (`train.handheld`: the training block of the `real_images` folder,
+motion blur + photometric augmentation), else with probability `pair_fraction` a true
 render pair (frames k and k+d of a momentba_plugin.synth sequence, matched through depth + poses,
 occlusions removed; `pairs.render_pair`), otherwise two homographic + photometric warps of a
 procedural image or (probability `render_fraction`) of a synthetic render. For every reference point
@@ -9,12 +11,18 @@ tracker does (`frontend.correlation`), and minimises
 
     L = CE(softmax(C / tau_train), bilinear one-hot at the true position)   (descriptors)
       + score_weight * BCE(score, [argmax within 1.5 px of the truth])      (score head = reliability)
-      + nll_weight * mean(e^T Sigma^-1 e + log det Sigma)                   (calibrated moments)
+      + nll_weight * mean(1/2 e^T Sigma^-1 e + 1/2 log det Sigma)           (calibrated moments)
 
-where Sigma is the moment covariance of softmax(C / tau_train) about the sub-pixel peak mu
-(`covariance.moment_covariance`, eigenvalues clamped to the tracker's [0.25, 100] px^2), e the true
-position minus mu, over the tracks whose peak is within 3 px of the truth (gross errors are the
-robust kernel's business, as in the tau calibration). tau_train is learned (log-parameterised).
+where Sigma is the moment covariance of softmax(C / tau_cov) about the sub-pixel peak mu
+(`covariance.moment_covariance` with window sigma_w and eigenvalues clamped to [eig_min, eig_max]
+px^2, the tracker's settings), e the true position minus mu (px), over the tracks whose peak is
+within 3 px of the truth (gross errors are the robust kernel's business, as in the tau calibration):
+the Gaussian negative log-likelihood of the truth, up to the constant log 2 pi. tau_train (the
+classifier's sharpness) and tau_cov (the covariance's scale, the tau the tracker is given when
+`tau_from` is 'nll') are separate learned parameters (log-parameterised): with one shared tau the
+cross-entropy, much the larger term, would set it. With `learn_sigma_w` / `learn_eig_min` the window
+width and the eigenvalue floor are learned by the NLL as well (`Trainee`). The NLL reaches the
+network too (through C), so the responses are trained to have calibrated moments.
 Data for step k come from an RNG seeded with (seed, k), so a resumed run draws the same batches as
 an uninterrupted one.
 """
@@ -32,10 +40,12 @@ import yaml
 from tqdm import tqdm
 
 from momentba_plugin.covariance import moment_covariance, subpixel_peak
+from momentba_plugin.covariance.spectral import clamp_eigenvalues
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.correlation import bilinear_sample, correlate, make_windows, sample_descriptors
 from momentba_plugin.frontend.network import STRIDE, DescriptorNet, NetworkConfig
 from momentba_plugin.frontend.tracker import TrackerOptions
+from momentba_plugin.train.handheld import RealFrames, real_pair
 from momentba_plugin.train.options import config_from_mapping
 from momentba_plugin.train.pairs import View, homography_pair, render_pair
 from momentba_plugin.train.procedural import procedural_image
@@ -57,7 +67,14 @@ class TrainConfig:
     scene with its own motion and with 'aggressive' motion, seed `seed`); render_fraction: share of
     the homography pairs warped from a synthetic render rather than a procedural image; nll_weight:
     weight of the moment NLL term; eig_min / eig_max / sigma_w: the covariance settings of that term
-    (px^2, px; the tracker's defaults)."""
+    (px^2, px; the tracker's defaults), their initial values where learned; tau_cov_init: initial
+    tau_cov (response units); learn_sigma_w, learn_eig_min: learn the window width / eigenvalue floor
+    by the NLL; tau_from: which tau the written weights carry, 'nees' (re-fitted after training on
+    held-out procedural pairs, `train.calibrate`) or 'nll' (tau_cov as trained); init_weights: a
+    weights folder (`frontend.learned.load_network`) to start the network from (None: random init;
+    tau_cov_init None then takes that folder's tau); real_images: folder of real grey frames
+    (`train.handheld`; None: no real pairs); real_fraction: share of real pairs in a batch;
+    blur_px / blur_prob: their motion-blur augmentation (px, probability per image)."""
 
     steps: int = 3000
     seed: int = 0
@@ -68,6 +85,15 @@ class TrainConfig:
     max_offset: float = 6.0
     lr: float = 2e-3
     tau_init: float = 0.05
+    tau_cov_init: float | None = 0.02
+    learn_sigma_w: bool = False
+    learn_eig_min: bool = False
+    tau_from: str = "nees"
+    init_weights: str | None = None
+    real_images: str | None = None
+    real_fraction: float = 0.0
+    blur_px: float = 9.0
+    blur_prob: float = 0.5
     score_weight: float = 0.2
     nll_weight: float = 0.1
     eig_min: float = TrackerOptions.eig_min  # the covariance settings the tracker uses (px², px)
@@ -86,16 +112,44 @@ class TrainConfig:
     def from_dict(cls, d: dict, source: str = "training config") -> "TrainConfig":
         cfg = config_from_mapping(cls, d, source)
         cfg.crop = tuple(cfg.crop)
+        if cfg.tau_from not in ("nees", "nll"):
+            raise ConfigError(f"{source}: tau_from: expected 'nees' or 'nll', got {cfg.tau_from!r}")
+        if not 0.0 <= cfg.real_fraction <= 1.0:
+            raise ConfigError(f"{source}: real_fraction: expected a share in [0, 1], got {cfg.real_fraction}")
+        if cfg.real_fraction > 0 and not cfg.real_images:
+            raise ConfigError(f"{source}: real_fraction={cfg.real_fraction} needs real_images (a folder of frames)")
+        if cfg.tau_from == "nll" and cfg.nll_weight <= 0:
+            raise ConfigError(f"{source}: tau_from 'nll' needs nll_weight > 0 (tau_cov is learned by the NLL)")
         return cfg
 
 
 class Trainee(torch.nn.Module):
-    """The network plus the learned training temperature."""
+    """The network, the learned training temperature tau_train and the covariance's parameters:
+    tau_cov and, where configured as learned, sigma_w (px) and eig_min (px^2), all log-parameterised."""
 
     def __init__(self, cfg: TrainConfig):
         super().__init__()
         self.net = DescriptorNet(NetworkConfig(**cfg.network))
+        tau_cov = cfg.tau_cov_init
+        if cfg.init_weights is not None:
+            from momentba_plugin.frontend.learned import load_network
+            net, meta = load_network(cfg.init_weights)
+            if dict(meta["network"]) != dict(cfg.network):
+                raise ConfigError(f"init_weights {cfg.init_weights}: network {meta['network']} is not the "
+                                  f"configured {cfg.network}")
+            self.net.load_state_dict(net.state_dict())
+            tau_cov = float(meta["tau"]) if tau_cov is None else tau_cov
+        if tau_cov is None:
+            raise ConfigError("tau_cov_init: None needs init_weights (whose tau it then takes)")
         self.log_tau = torch.nn.Parameter(torch.tensor(float(np.log(cfg.tau_init))))
+        self.log_tau_cov = torch.nn.Parameter(torch.tensor(float(np.log(tau_cov))))
+        self.log_sigma_w = torch.nn.Parameter(torch.tensor(float(np.log(cfg.sigma_w))), requires_grad=cfg.learn_sigma_w)
+        self.log_eig_min = torch.nn.Parameter(torch.tensor(float(np.log(cfg.eig_min))), requires_grad=cfg.learn_eig_min)
+
+    def covariance_settings(self) -> dict:
+        """The covariance parameters as trained: tau (response units), sigma_w (px), eig_min (px^2)."""
+        return {"tau": self.log_tau_cov.exp().item(), "sigma_w": self.log_sigma_w.exp().item(),
+                "eig_min": self.log_eig_min.exp().item()}
 
 
 def pair_source(cfg: TrainConfig, out_dir=None, progress=False):
@@ -103,6 +157,7 @@ def pair_source(cfg: TrainConfig, out_dir=None, progress=False):
     procedural image or (share `render_fraction`) of a crop of a synthetic render."""
     needs_renders = cfg.pair_fraction > 0 or cfg.render_fraction > 0
     pool = render_pool(cfg, out_dir, progress) if needs_renders else None
+    frames = RealFrames(cfg.real_images) if cfg.real_fraction > 0 else None
     h, w = cfg.crop
 
     def homography_source(rng):
@@ -115,6 +170,9 @@ def pair_source(cfg: TrainConfig, out_dir=None, progress=False):
         return procedural_image(rng, h + 64, w + 64)
 
     def draw(rng):
+        if frames is not None and rng.uniform() < cfg.real_fraction:
+            return real_pair(rng, frames, frames.train, cfg.crop, cfg.points, blur_px=cfg.blur_px,
+                             blur_prob=cfg.blur_prob)
         if pool is not None and rng.uniform() < cfg.pair_fraction:
             seq = pool.sequences[int(rng.integers(len(pool.sequences)))]
             gap = int(rng.integers(1, min(cfg.max_gap, len(seq) - 1) + 1))
@@ -209,28 +267,51 @@ def batch_loss(model: Trainee, cfg: TrainConfig, pairs, offsets):
     reliable = torch.from_numpy((err <= 1.5).astype(np.float32))
     score_at = bilinear_sample(score_flat, pa, STRIDE, (mh, mw), base_a)[:, 0]
     bce = F.binary_cross_entropy_with_logits(score_at, reliable)
-    nll = moment_nll(resp / tau, torch.from_numpy(win.valid), pb - win.origin + cfg.radius, err <= 3.0, cfg) \
+    tau_cov = model.log_tau_cov.exp()
+    nll = moment_nll(resp / tau_cov, torch.from_numpy(win.valid), pb - win.origin + cfg.radius, err <= 3.0,
+                     sigma_w=model.log_sigma_w.exp() if cfg.learn_sigma_w else cfg.sigma_w,
+                     eig_min=model.log_eig_min.exp() if cfg.learn_eig_min else cfg.eig_min, eig_max=cfg.eig_max) \
         if cfg.nll_weight > 0 else resp.new_zeros(())
     loss = ce + cfg.score_weight * bce + cfg.nll_weight * nll
     stats = {"loss": loss.item(), "ce": ce.item(), "bce": bce.item(), "nll": nll.item(), "tau": tau.item(),
-             "acc1": float((err <= 1.0).mean()), "acc3": float((err <= 3.0).mean())}
+             "acc1": float((err <= 1.0).mean()), "acc3": float((err <= 3.0).mean()), "tau_cov": tau_cov.item()}
     return loss, stats
 
 
-def moment_nll(logits, valid, truth, inlier, cfg: TrainConfig) -> torch.Tensor:
-    """Mean Gaussian NLL e^T Sigma^-1 e + log det Sigma (constant dropped) of the true positions
-    `truth` (N, 2) map cells under (mu, Sigma) of the maps `logits` = C / tau (N, S, S), over the
-    `inlier` (N,) bool tracks; differentiable in the logits (hence in the network and tau)."""
+#: window width standing for "no window" when sigma_w is learned and applied to the logits instead (px):
+#: its factor exp(-d^2 / (2 sigma^2)) is above 1 - 1e-5 over a +-40 px map
+_NO_WINDOW_PX = 1e4
+
+
+def moment_nll(logits, valid, truth, inlier, *, sigma_w, eig_min, eig_max) -> torch.Tensor:
+    """Mean Gaussian NLL 1/2 e^T Sigma^-1 e + 1/2 log det Sigma (the constant log 2 pi dropped) of the
+    true positions `truth` (N, 2) map cells under (mu, Sigma) of the maps `logits` = C / tau (N, S, S)
+    (mu the sub-pixel peak, Sigma the moment covariance, px^2, one map cell = one px), over the
+    `inlier` (N,) bool tracks; differentiable in the logits (hence in the network and tau).
+
+    sigma_w (px) and eig_min (px^2) are floats (the tracker's computation, `moment_covariance` as is)
+    or 0-d tensors to learn: a tensor sigma_w enters as the log-window -|x - mu|^2 / (2 sigma_w^2)
+    added to the logits (the same P as the window inside `moment_covariance`), a tensor eig_min as the
+    eigenvalue floor applied after it (`spectral.clamp_eigenvalues` with a tensor bound)."""
     inlier = torch.from_numpy(np.asarray(inlier, bool))
     if not bool(inlier.any()):
         return logits.new_zeros(())
     z, ok = logits[inlier], valid[inlier]
     mu, _, _ = subpixel_peak(z, ok)
-    Sigma = moment_covariance(z, mu, tau=1.0, sigma_w=cfg.sigma_w, eig_min=cfg.eig_min, eig_max=cfg.eig_max,
-                              valid=ok)
+    if isinstance(sigma_w, torch.Tensor):
+        size = z.shape[-1]
+        d = torch.arange(size, dtype=z.dtype)
+        d2 = (d[None, None, :] - mu[:, None, 0:1]) ** 2 + (d[None, :, None] - mu[:, 1:2, None]) ** 2
+        z, sigma_w = z - d2 / (2.0 * sigma_w.to(z.dtype) ** 2), _NO_WINDOW_PX
+    floor = eig_min
+    if isinstance(eig_min, torch.Tensor):
+        eig_min = min(1e-6, eig_max)
+    Sigma = moment_covariance(z, mu, tau=1.0, sigma_w=sigma_w, eig_min=eig_min, eig_max=eig_max, valid=ok)
+    if isinstance(floor, torch.Tensor):
+        Sigma, _ = clamp_eigenvalues(Sigma, floor.to(Sigma.dtype), torch.tensor(float(eig_max), dtype=Sigma.dtype))
     e = torch.from_numpy(truth[inlier.numpy()]).to(z.dtype) - mu
     maha = (e[:, None, :] @ torch.linalg.solve(Sigma, e[:, :, None]))[:, 0, 0]
-    return (maha + torch.logdet(Sigma)).mean()
+    return 0.5 * (maha + torch.logdet(Sigma)).mean()
 
 
 def window_cross_entropy(resp, valid, truth, tau):
@@ -285,7 +366,7 @@ def train(cfg: TrainConfig, out_dir, *, resume=False, progress=True) -> Trainee:
     log_file = open(out / LOG, "a" if start else "w")
     if not start:
         log_file.write(f"# momentba train descriptors; config: {asdict(cfg)}\n"
-                       "# step loss ce bce nll tau acc1 acc3 elapsed_s\n")
+                       "# step loss ce bce nll tau acc1 acc3 tau_cov elapsed_s\n")
         log_file.flush()
     draw = pair_source(cfg, out, progress)
     t0 = time.perf_counter() - elapsed
@@ -304,7 +385,7 @@ def train(cfg: TrainConfig, out_dir, *, resume=False, progress=True) -> Trainee:
         if done % cfg.log_every == 0 or done == cfg.steps:
             mean = {k: np.mean([s[k] for s in window]) for k in window[0]}
             window = []
-            line = " ".join(f"{mean[k]:.4f}" for k in ("loss", "ce", "bce", "nll", "tau", "acc1", "acc3"))
+            line = " ".join(f"{mean[k]:.4f}" for k in ("loss", "ce", "bce", "nll", "tau", "acc1", "acc3", "tau_cov"))
             log_file.write(f"{done} {line} {time.perf_counter() - t0:.0f}\n")
             log_file.flush()
             bar.set_postfix(ce=f"{mean['ce']:.3f}", acc1=f"{mean['acc1']:.2f}")

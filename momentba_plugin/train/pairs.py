@@ -1,7 +1,8 @@
 """Training pairs with exact correspondences.
 
-`homography_pair`: two random homographic + photometric warps of one source image (procedural or a
-synthetic render): image A, image B, and the map p_A -> p_B (exact). `render_pair`: crops of two
+`homography_pair`: two random homographic + photometric warps of one source image (procedural, a
+synthetic render or a real frame, `train.handheld`): image A, image B, and the map p_A -> p_B
+(exact: `homography_views` warps any source, so the map is exact whatever the content). `render_pair`: crops of two
 frames of one synthetic sequence, matched through the renderer's depth and poses
 (geometry.correspondence.true_correspondences, occluded points removed): real 3-D parallax,
 occlusions and the renderer's own noise and exposure changes.
@@ -25,6 +26,7 @@ class Pair:
     image_b: np.ndarray
     points_a: np.ndarray
     points_b: np.ndarray  #: NaN rows: no visible match (render pairs only; training drops them)
+    H_ab: np.ndarray | None = None  #: 3x3 homography p_A -> p_B (homography pairs; None for render pairs)
 
 
 @dataclass
@@ -54,6 +56,26 @@ def apply_homography(H, pts):
     return ph[:, :2] / ph[:, 2:3]
 
 
+def motion_blur(rng, img, max_length: float):
+    """A linear motion blur of random length in [0, max_length] px and random direction, centred (the
+    kernel's centroid is its middle, so the blur does not move the content: the truth stays exact)."""
+    length = float(rng.uniform(0.0, max_length))
+    angle = float(rng.uniform(0.0, np.pi))
+    if length < 1.0:
+        return img
+    half = int(np.ceil(length / 2.0))
+    size = 2 * half + 1
+    kernel = np.zeros((size, size), np.float32)
+    t = np.linspace(-length / 2.0, length / 2.0, max(2, int(np.ceil(4 * length))))
+    for x, y in zip(half + t * np.cos(angle), half + t * np.sin(angle)):  # the line, bilinearly splatted
+        x0, y0 = min(int(np.floor(x)), size - 2), min(int(np.floor(y)), size - 2)
+        fx, fy = x - x0, y - y0
+        kernel[y0:y0 + 2, x0:x0 + 2] += np.array([[(1 - fx) * (1 - fy), fx * (1 - fy)], [(1 - fx) * fy, fx * fy]],
+                                                 np.float32)
+    kernel /= kernel.sum()
+    return cv2.filter2D(img, -1, kernel, borderType=cv2.BORDER_REFLECT)
+
+
 def photometric(rng, img):
     """Random gain, offset, gamma, blur and noise (independently per image)."""
     out = img * rng.uniform(0.6, 1.4) + rng.uniform(-0.2, 0.2)
@@ -64,10 +86,11 @@ def photometric(rng, img):
     return np.clip(out, 0, 1).astype(np.float32)
 
 
-def homography_pair(rng, source, out_shape, n_points, *, border=4) -> Pair:
-    """Warp `source` twice (A mildly, B strongly) into `out_shape`; sample n_points visible matches."""
+def homography_views(rng, source, out_shape):
+    """(image_a, image_b, H_ab): `source` (sh, sw[, channels]) warped twice (A mildly, B strongly)
+    into `out_shape` (h, w) by bilinear interpolation, and the exact map p_A -> p_B (pixels)."""
     h, w = out_shape
-    sh, sw = source.shape
+    sh, sw = source.shape[:2]
     # map the output frame onto the middle of the source, then warp
     to_src = np.array([[1, 0, (sw - w) / 2.0], [0, 1, (sh - h) / 2.0], [0, 0, 1]])
     H_a = random_homography(rng, h, w, 5.0, (0.9, 1.1), 0.02, 4.0)
@@ -76,10 +99,16 @@ def homography_pair(rng, source, out_shape, n_points, *, border=4) -> Pair:
     H_src_to_b = H_b @ np.linalg.inv(to_src)
     image_a = cv2.warpPerspective(source, H_src_to_a, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     image_b = cv2.warpPerspective(source, H_src_to_b, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-    H_ab = H_src_to_b @ np.linalg.inv(H_src_to_a)
+    return image_a, image_b, H_src_to_b @ np.linalg.inv(H_src_to_a)
+
+
+def homography_pair(rng, source, out_shape, n_points, *, border=4, augment=photometric) -> Pair:
+    """`homography_views` of `source`; n_points sampled in A (`sample_points`) with their exact
+    matches in B; augment(rng, image) applied to each image afterwards (default `photometric`)."""
+    image_a, image_b, H_ab = homography_views(rng, source, out_shape)
     pts_a = sample_points(rng, image_a, n_points, border)
     pts_b = apply_homography(H_ab, pts_a)
-    return Pair(photometric(rng, image_a), photometric(rng, image_b), pts_a, pts_b)
+    return Pair(augment(rng, image_a), augment(rng, image_b), pts_a, pts_b, H_ab)
 
 
 def sample_points(rng, image, n_points, border):
