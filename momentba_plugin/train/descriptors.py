@@ -68,7 +68,8 @@ class TrainConfig:
     the homography pairs warped from a synthetic render rather than a procedural image; nll_weight:
     weight of the moment NLL term; eig_min / eig_max / sigma_w: the covariance settings of that term
     (px^2, px; the tracker's defaults), their initial values where learned; tau_cov_init: initial
-    tau_cov (response units); learn_sigma_w, learn_eig_min: learn the window width / eigenvalue floor
+    tau_cov (response units); lr_covariance: peak learning rate of the covariance parameters (per
+    step on their logs); learn_sigma_w, learn_eig_min: learn the window width / eigenvalue floor
     by the NLL; tau_from: which tau the written weights carry, 'nees' (re-fitted after training on
     held-out procedural pairs, `train.calibrate`) or 'nll' (tau_cov as trained); init_weights: a
     weights folder (`frontend.learned.load_network`) to start the network from (None: random init;
@@ -83,7 +84,8 @@ class TrainConfig:
     crop: tuple = (128, 192)
     radius: int = 20
     max_offset: float = 6.0
-    lr: float = 2e-3
+    lr: float = 2e-3  #: the network's and tau_train's peak learning rate (one-cycle schedule)
+    lr_covariance: float = 2e-2
     tau_init: float = 0.05
     tau_cov_init: float | None = 0.02
     learn_sigma_w: bool = False
@@ -145,6 +147,14 @@ class Trainee(torch.nn.Module):
         self.log_tau_cov = torch.nn.Parameter(torch.tensor(float(np.log(tau_cov))))
         self.log_sigma_w = torch.nn.Parameter(torch.tensor(float(np.log(cfg.sigma_w))), requires_grad=cfg.learn_sigma_w)
         self.log_eig_min = torch.nn.Parameter(torch.tensor(float(np.log(cfg.eig_min))), requires_grad=cfg.learn_eig_min)
+
+    def parameter_groups(self, cfg: TrainConfig) -> list:
+        """Optimiser groups: the network and tau_train at `lr`, the covariance's log-parameters at
+        `lr_covariance` (Adam moves a log-parameter by about its lr per step whatever the loss weight,
+        so at the network's lr a fine-tuning run of a few hundred steps could not move tau_cov far)."""
+        cov = [self.log_tau_cov, self.log_sigma_w, self.log_eig_min]
+        return [{"params": [*self.net.parameters(), self.log_tau], "lr": cfg.lr},
+                {"params": [p for p in cov if p.requires_grad], "lr": cfg.lr_covariance}]
 
     def covariance_settings(self) -> dict:
         """The covariance parameters as trained: tau (response units), sigma_w (px), eig_min (px^2)."""
@@ -347,8 +357,9 @@ def train(cfg: TrainConfig, out_dir, *, resume=False, progress=True) -> Trainee:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     model = Trainee(cfg)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.steps, pct_start=0.05)
+    opt = torch.optim.Adam(model.parameter_groups(cfg))
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, [g["lr"] for g in opt.param_groups], total_steps=cfg.steps,
+                                                pct_start=0.05)
     start, elapsed = 0, 0.0
     ckpt_path = out / CHECKPOINT
     if resume and ckpt_path.exists():
