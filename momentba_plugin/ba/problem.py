@@ -69,14 +69,12 @@ def _index_set(values, n: int, name: str) -> np.ndarray:
     mask = np.zeros(n, dtype=bool)
     if values is None:
         return mask
-    if isinstance(values, range):
-        values = list(values)
-    idx = np.asarray(values) if not (isinstance(values, (list, tuple)) and len(values) == 0) else np.zeros(0, np.int64)
+    idx = np.asarray(list(values) if isinstance(values, range) else values)
     if idx.dtype == bool:
         if idx.shape != (n,):
             raise SolverError(f"{name}: boolean mask must have shape ({n},), got {idx.shape}")
         return idx.copy()
-    mask[checks.index_array(idx.ravel() if idx.ndim == 0 else idx, name, n, error=SolverError)] = True
+    mask[checks.index_array(np.atleast_1d(idx), name, n, error=SolverError)] = True
     return mask
 
 
