@@ -202,5 +202,6 @@ def real_tensor(x, name: str, tail: tuple = (), *, error, like=None, n: int | No
         values = t.detach().numpy() if cpu else t.detach()       # numpy: ~4x less overhead on small arrays
         if not bool((np.isfinite(values) if cpu else torch.isfinite(values)).all()):
             bad = nonfinite_rows(t.detach().cpu().double().numpy())
-            raise error(f"{name}: {int(bad.sum())} of {t.shape[0]} rows are not finite (NaN or inf): rows {row_list(bad)}")
+            raise error(f"{name}: {int(bad.sum())} of {t.shape[0]} rows are not finite (NaN or inf): "
+                        f"rows {row_list(bad)}")
     return t

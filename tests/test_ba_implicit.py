@@ -170,7 +170,7 @@ def test_non_converged_forward_is_reported():
 # ------------------------------------------------------------------ weak points (seen once, no parallax)
 def _window_with_weak_points(seed, one_view=True, far=True):
     """A 4-camera window (cameras 0, 1 fixed) with 30 ordinary points, plus optionally a point seen by
-    camera 2 only, 6 m in front of it, and a point 1e8 m away (1e-6 deg parallax) seen by cameras 1, 2
+    camera 2 only, 6 m in front of it, and a point 1e8 m away (~3e-7 deg parallax) seen by cameras 1, 2
     and 3 at its exact projections. Returns (problem dict, indices of the weak points)."""
     pb = make_problem(4, 30, seed=seed, rot_noise=0.01, trans_noise=0.02, point_noise=0.05, noise_scale=0.5)
     rng = np.random.default_rng(seed + 100)
@@ -257,7 +257,7 @@ WEAK_FD_RTOL = 1e-4
 @pytest.mark.parametrize("one_view, far", [(True, False), (False, True), (True, True)])
 @pytest.mark.parametrize("target", ["poses", "points"])
 def test_weak_points_are_held_and_the_rest_is_exact(seed, one_view, far, target):
-    """A point seen by one camera and a point at ~1e-7 deg parallax are listed in the report, and the
+    """A point seen by one camera and a point at ~3e-7 deg parallax are listed in the report, and the
     gradient of the free poses / the other points is nonzero and equals central differences of the
     full solve."""
     report, weak, ours, fd, g_norm = _weak_window_check(seed, target, one_view, far)

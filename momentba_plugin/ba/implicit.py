@@ -6,11 +6,11 @@ the solution the gradient of E in the left-twist chart vanishes, ``grad_X E(X*, 
 
     dL/dtheta = -v^T d(grad_X E)/dtheta,   with   H v = dL/dX*,
 
-H the Hessian of E at X* (weak points: see below) -- by default the exact one (per-observation 9x9 blocks from torch.func,
-residual curvature and Huber rho'' included); ``hessian="gauss_newton"`` uses the IRLS-weighted
-J^T W J instead, which is exact only at zero residual (about 4% gradient error at typical pixel
-noise on the test problems) -- solved through the same Schur structure as the forward with
-no damping. ``v^T grad_X E`` is linear in v and, since the Jacobian of the residuals does not depend
+H the Hessian of E at X* (for weak points see below) -- by default the exact one (per-observation
+9x9 blocks from torch.func, residual curvature and Huber rho'' included); ``hessian="gauss_newton"``
+uses the IRLS-weighted J^T W J instead, which is exact only at zero residual (about 4% gradient
+error at typical pixel noise on the test problems) -- solved through the same Schur structure as
+the forward with no damping. ``v^T grad_X E`` is linear in v and, since the Jacobian of the residuals does not depend
 on (uv, info), it is ``sum_i w_i r_i^T W_i (J_i v)``: one scalar on a small torch graph, one
 backward call. A returned pose ``T = exp(delta) T*`` gives ``dL/ddelta`` from ``A = dL/dT T*^T``:
 rho = A[:3, 3], phi = (A21 - A12, A02 - A20, A10 - A01).
@@ -51,7 +51,7 @@ log = logging.getLogger(__name__)
 #: puts a relative error of about O * 1.1e-16 / ratio on the inverse of the smallest eigenvalue, 1e-5 at
 #: 1e-10 for O = 100; measured (tests/test_ba_implicit.py windows): ordinary points 1e-6 .. 1e-5, far
 #: points whose depth the pixel noise still fixes 2e-8 .. 4e-7, a point seen once 1e-16, a point at
-#: 1e-6 deg parallax 7e-14 -- the threshold lies two decades from both groups.
+#: 2.8e-7 deg parallax 7e-14 -- the threshold lies two decades from both groups.
 POINT_RTOL = 1e-10
 
 

@@ -131,7 +131,8 @@ def build_problem(T_cw, points, cam_idx, pt_idx, uv, info, K, *, fixed=(0,), fix
     if invalid_info not in ("raise", "reject"):
         raise SolverError(f"invalid_info: expected 'raise' or 'reject', got {invalid_info!r}")
     if bad_info.any() and invalid_info == "raise":
-        raise SolverError(f"info: {int(bad_info.sum())} of {n_obs} information matrices are unusable ({_info_problems(W, bad_info)}); "
+        raise SolverError(f"info: {int(bad_info.sum())} of {n_obs} information matrices are unusable "
+                          f"({_info_problems(W, bad_info)}); "
                           "expected symmetric positive definite 2x2 blocks W = Sigma^-1 in px^-2 "
                           "(or pass invalid_info='reject' to drop those observations)")
     depth = np.einsum("oj,oj->o", T[cam, 2, :3], X[pt]) + T[cam, 2, 3]
