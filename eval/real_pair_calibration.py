@@ -17,7 +17,8 @@ Per tracker, over the keypoints whose truth lies inside B (8 px margin):
 - valid: the share the tracker keeps (its forward-backward / score / border gates);
 - within 3 px: the share of the valid tracks with |e| <= 3 px (e = match - truth, px), and of all;
 - in 95 % ellipse: the share of the valid tracks with e^T Sigma^-1 e <= 5.991 (chi^2_2; target 0.95);
-  also NEES mean / median;
+  also NEES mean / median, of all valid tracks and of those within 3 px (the population whose mean
+  NEES the training's NLL and the NEES calibration of tau drive to 2);
 - Spearman: the DAC check of `covariance_quality.dac_check` (10 equal-count bins by lambda_max,
   predicted sqrt(mean lambda_max) vs RMS error along the major axis), over the valid tracks and over
   the valid tracks within 3 px (a few gross errors decide a bin's RMS).
@@ -101,6 +102,7 @@ def summarise(tracks: list[dict]) -> dict:
         "median_error_px": float(np.median(err)), "median_error_inliers_px": float(np.median(err[inl])),
         "in95": float((q <= CHI2_2_95).mean()), "in95_inliers": float((q[inl] <= CHI2_2_95).mean()),
         "nees_mean": float(q.mean()), "nees_median": float(np.median(q)),
+        "nees_mean_inliers": float(q[inl].mean()), "nees_median_inliers": float(np.median(q[inl])),
         "dac_spearman": rho, "dac_spearman_inliers": rho_inl,
         "dac_pred_sigma_inliers": pred.round(3).tolist(), "dac_rms_error_inliers": meas.round(3).tolist(),
     })
@@ -123,6 +125,7 @@ def print_table(report: dict, title: str) -> None:
     cols = [("valid", "valid_fraction"), ("within 3 px (valid)", "within_3px_of_valid"),
             ("within 3 px (all)", "within_3px_of_all"), ("median err px", "median_error_px"),
             ("in 95 % ellipse", "in95"), ("in 95 %, <= 3 px", "in95_inliers"), ("NEES median", "nees_median"),
+            ("NEES mean, <= 3 px", "nees_mean_inliers"),
             ("DAC Spearman", "dac_spearman"), ("DAC Spearman, <= 3 px", "dac_spearman_inliers")]
     print(f"\n### {title}\n")
     print("| tracker | tau | tracks | " + " | ".join(c for c, _ in cols) + " |")

@@ -61,3 +61,29 @@ def textured_folder(folder: Path, frames: int = 2, shift=(2, 1)) -> Path:
         cv2.imwrite(str(folder / f"{i:06d}.png"), np.clip(crop, 0, 255).astype(np.uint8))
     (folder / "camera.yaml").write_text("fx: 100\nfy: 100\ncx: 80\ncy: 60\nwidth: 160\nheight: 120\n")
     return folder
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Training and tracking steps with one torch thread: two OpenMP threads on the shared two cores
+    made training steps 10-100x slower."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def procedural_frames(folder: Path, frames: int, shape, seed: int = 0) -> Path:
+    """`frames` grey PNG frames of shape (H, W) of procedural texture (`train.procedural`) in `folder`,
+    named like the handheld clip (%06d.png): a stand-in for a real image folder."""
+    import cv2
+    import numpy as np
+
+    from momentba_plugin.train.procedural import procedural_image
+
+    rng = np.random.default_rng(seed)
+    for k in range(frames):
+        cv2.imwrite(str(folder / f"{k:06d}.png"), (procedural_image(rng, *shape) * 255).astype(np.uint8))
+    return folder

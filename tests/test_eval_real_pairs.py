@@ -4,13 +4,11 @@ import importlib.util
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
-import torch
 
+from conftest import procedural_frames
 from momentba_plugin.train.handheld import split_frames
-from momentba_plugin.train.procedural import procedural_image
 
 _PATH = Path(__file__).resolve().parents[1] / "eval" / "real_pair_calibration.py"
 
@@ -23,22 +21,13 @@ def rp():
     return module
 
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
+
+
 @pytest.fixture(scope="module")
 def frames(tmp_path_factory):
-    """Twelve 180x240 grey frames of procedural texture (a stand-in for the handheld clip)."""
-    folder = tmp_path_factory.mktemp("frames")
-    rng = np.random.default_rng(1)
-    for k in range(12):
-        cv2.imwrite(str(folder / f"{k:06d}.png"), (procedural_image(rng, 180, 240) * 255).astype(np.uint8))
-    return folder
-
-
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+    """Twelve 180x240 frames of procedural texture (a stand-in for the handheld clip)."""
+    return procedural_frames(tmp_path_factory.mktemp("frames"), 12, (180, 240), seed=1)
 
 
 def test_pairs_are_validation_frames_and_seeded(rp, frames):

@@ -10,13 +10,7 @@ from momentba_plugin.train.descriptors import TrainConfig, bilinear_target, make
 from momentba_plugin.train.pairs import homography_pair, random_homography, apply_homography
 from momentba_plugin.train.procedural import procedural_image
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """Training steps with one thread: two OpenMP threads on the shared two cores made them 10-100x slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 TINY = dict(steps=4, batch=2, points=16, crop=(64, 96), render_fraction=0.0, pair_fraction=0.0,

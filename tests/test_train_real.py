@@ -9,27 +9,18 @@ from momentba_plugin.errors import ConfigError
 from momentba_plugin.train.descriptors import TrainConfig, Trainee, batch_loss, make_batch, moment_nll, pair_source
 from momentba_plugin.train.handheld import GUARD_FRAMES, RealFrames, real_pair, split_frames
 from momentba_plugin.train.pairs import apply_homography, homography_views, motion_blur
-from momentba_plugin.train.procedural import procedural_image
+from conftest import procedural_frames
 
 TINY_NET = {"c1": 4, "c2": 8, "c4": 8, "desc_dim": 8}
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")
 def frame_folder(tmp_path_factory):
-    """Twelve 360x640 grey PNG frames of procedural texture (a stand-in for the handheld clip)."""
-    folder = tmp_path_factory.mktemp("frames")
-    rng = np.random.default_rng(0)
-    for k in range(12):
-        cv2.imwrite(str(folder / f"{k:06d}.png"), (procedural_image(rng, 360, 640) * 255).astype(np.uint8))
-    return folder
+    """Twelve frames of the handheld clip's size (360x640) of procedural texture."""
+    return procedural_frames(tmp_path_factory.mktemp("frames"), 12, (360, 640))
 
 
 def test_homography_views_map_every_source_coordinate_exactly():
