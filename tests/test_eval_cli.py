@@ -243,3 +243,24 @@ def test_report_gets_the_long_form_rows_and_the_markdown_tables(two_jobs, monkey
     assert all((Path(r["run_dir"]) / "trajectory.txt").is_file() for r in seen["rows"])
     assert list(seen["tables"]) == ["RPE per sequence (paper layout)", "Frames tracked", "anisotropic vs constant"]
     assert seen["tables"]["Frames tracked"].startswith("| Method | tiny hospital |")
+
+
+def test_sigterm_ends_the_experiment_after_the_current_run(tmp_path):
+    """SIGTERM stops the running job after its current frame (as `momentba run`) and starts no
+    further job; the tables are written from the rows so far and the exit status is 130."""
+    import signal
+    import subprocess
+    import sys
+
+    from conftest import interrupt_when_written
+
+    path = _write(tmp_path, EXPERIMENT.replace('"synthetic:hospital:15:0"', '"synthetic:hospital:200:0"'))
+    out = tmp_path / "o"
+    proc = subprocess.Popen([sys.executable, "-m", "momentba_plugin.cli", "eval", str(path), "--out", str(out),
+                             "--quiet", "--no-report"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    traj = out / "tiny_hospital" / "ncc_constant" / "trajectory.txt"
+    assert interrupt_when_written(proc, traj, 3, lambda: proc.send_signal(signal.SIGTERM), timeout_s=300) == 130
+    rows = json.loads((out / "results.json").read_text())["rows"]
+    assert [(r["method"], r["status"], r["valid"]) for r in rows] == [("ncc constant", "interrupted", False)]
+    assert not (out / "tiny_hospital" / "ncc_anisotropic").exists()
+    assert "run interrupted" in (out / "results.md").read_text()

@@ -19,6 +19,7 @@ from momentba_plugin.errors import ConfigError
 from momentba_plugin.evaluation.jobs import run_job, worker_init
 
 BACKENDS = ("pool", "ray")
+log = logging.getLogger(__name__)
 
 
 def _progress(jobs, quiet: bool):
@@ -28,11 +29,16 @@ def _progress(jobs, quiet: bool):
 
 
 def _sequential(jobs, sequences, force, bar) -> list:
+    """The jobs in this process; a run stopped by SIGTERM or Ctrl-C (status 'interrupted') ends the
+    experiment there: the rows so far are returned and the later jobs are not started."""
     rows = []
     for job in jobs:
         bar.set_postfix_str(f"{job.sequence.name} {job.method} r{job.repeat}")
         rows.append(run_job(job, sequences.get(job.sequence.path), force))
         bar.update()
+        if rows[-1]["status"] == "interrupted":
+            log.warning("%s interrupted: %d of %d jobs not started", job.run_dir, len(jobs) - len(rows), len(jobs))
+            break
     return rows
 
 
@@ -84,8 +90,8 @@ def _ray(jobs, workers, address, force, bar) -> list:
 def run_jobs(jobs, sequences=None, *, backend: str = "pool", workers: int | None = None, address=None,
              force: bool = False, quiet: bool = False) -> list:
     """The rows of `jobs` in their order. backend 'pool': `workers` > 1 spawned processes (each with
-    one torch / OpenCV thread), else this process, reusing the loaded `sequences` ({path: Sequence});
-    'ray': Ray tasks (see the module docstring)."""
+    one torch / OpenCV thread), else this process, reusing the loaded `sequences` ({path: Sequence};
+    an interrupted run ends the list there); 'ray': Ray tasks (see the module docstring)."""
     if backend not in BACKENDS:
         raise ConfigError(f"--backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
     if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
