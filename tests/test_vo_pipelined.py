@@ -112,9 +112,10 @@ def test_a_loss_right_after_a_pipelined_keyframe_gives_the_synchronous_trajector
     seq, vo, rows = run_vo(blanked(), pipelined())
     idx = [r[0] for r in rows]
     assert idx == sorted(idx) and set(range(110)) - set(idx) == {60, 61, 62}
-    assert vo.counters["losses"] == 1 and len(vo.maps) == 2
+    # relocalised at 63 in the same map; that frame is a keyframe whose BA is pipelined too
+    assert vo.counters["losses"] == 1 and len(vo.maps) == 1 and vo.relocalised_frames == [63]
     assert vo.counters["ba_jobs"] == vo.counters["keyframes"]
-    assert 59 in [k[1] for k in vo.pop_keyframes()]  # its BA was pending when frame 60 was lost
+    assert {59, 63} <= {k[1] for k in vo.pop_keyframes()}  # 59's BA was pending when frame 60 was lost
     np.testing.assert_array_equal(vo.trajectory[1], sync.trajectory[1])
 
 

@@ -88,7 +88,7 @@ def test_blank_frames_are_lost_then_relocalised_in_the_same_map():
 
 def test_blank_frames_keep_the_scale_across_the_loss():
     # relocalisation continues in the same map, so the scale after the gap is the map's own: seeds
-    # 0-7 gave ratios 0.972-1.044 (before relocalisation, a new map scaled by the last speed: 0.51-1.21)
+    # 0-7 gave ratios 0.974-1.015 (before relocalisation, a new map scaled by the last speed: 0.51-1.21)
     ratios = []
     for seed in range(4):
         _, seq, vo = _run_with_blank_frames(seed)

@@ -50,10 +50,13 @@ mapping:
 relocalisation:
   max_lost_frames: 40
   keyframes: 3
-  min_inliers: 40
+  min_inliers: 30
+  min_variance_px2: 4.0
   ransac_threshold_px: 4.0
   ransac_iterations: 200
   ransac_confidence: 0.99
   ransac_seed: 0
+  descriptor_matching: true
+  orb_features: 2000
 output:
   json_every: 100

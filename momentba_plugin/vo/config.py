@@ -156,14 +156,21 @@ class RelocalisationConfig:
     max_lost_frames: int = 40
     #: newest keyframes (still in the map) tried per frame, newest first
     keyframes: int = 3
-    #: pose-only inliers (chi^2 2 dof <= tracking.huber) that accept a relocalised pose
-    min_inliers: int = 40
+    #: PnP inliers and then pose-only inliers (chi^2 2 dof <= tracking.huber) that accept a
+    #: relocalised pose (tracking itself needs tracking.min_inliers)
+    min_inliers: int = 30
+    #: px² added (times I) to the match covariances in the relocalisation's pose-only step
+    min_variance_px2: float = 4.0
     #: PnP + RANSAC (AP3P on minimal sets of 4, vo/relocalisation.py): reprojection threshold
     #: (undistorted px), most iterations, confidence (stops earlier), and the seed of the draws
     ransac_threshold_px: float = 4.0
     ransac_iterations: int = 200
     ransac_confidence: float = 0.99
     ransac_seed: int = 0
+    #: a third hypothesis of search centres from ORB features matched over the whole frame (for
+    #: motions beyond the tracker's reach), with this many ORB features per image
+    descriptor_matching: bool = True
+    orb_features: int = 2000
 
 
 @dataclass
@@ -223,13 +230,16 @@ def validate(cfg: VOConfig, source: str) -> None:
                 "output.json_every": cfg.output.json_every,
                 "relocalisation.keyframes": cfg.relocalisation.keyframes,
                 "relocalisation.min_inliers": cfg.relocalisation.min_inliers,
-                "relocalisation.ransac_iterations": cfg.relocalisation.ransac_iterations}
+                "relocalisation.ransac_iterations": cfg.relocalisation.ransac_iterations,
+                "relocalisation.orb_features": cfg.relocalisation.orb_features}
     for name, value in positive.items():
         if value < 1:
             raise ConfigError(f"{source}: {name} must be >= 1, got {value}")
     rl = cfg.relocalisation
     if rl.max_lost_frames < 0:
         raise ConfigError(f"{source}: relocalisation.max_lost_frames must be >= 0, got {rl.max_lost_frames}")
+    if not rl.min_variance_px2 >= 0:
+        raise ConfigError(f"{source}: relocalisation.min_variance_px2 must be >= 0, got {rl.min_variance_px2}")
     if not rl.ransac_threshold_px > 0:
         raise ConfigError(f"{source}: relocalisation.ransac_threshold_px must be > 0, got {rl.ransac_threshold_px}")
     if not 0 < rl.ransac_confidence < 1:

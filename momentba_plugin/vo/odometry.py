@@ -111,6 +111,7 @@ class _Frame:
     index: int
     timestamp: float
     image: object          # what the tracker takes (a prepared handle when it has `prepare`)
+    grey: np.ndarray       # uint8 (H, W)
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
@@ -222,7 +223,7 @@ class VisualOdometry:
         t0 = time.perf_counter()
         grey = _grey(frame.image)
         image = self.tracker.prepare(grey) if hasattr(self.tracker, "prepare") else grey
-        cur = _Frame(int(frame.index), float(frame.timestamp), image)
+        cur = _Frame(int(frame.index), float(frame.timestamp), image, grey)
         self.timings["prepare"] += time.perf_counter() - t0
         n_before = len(self.frame_indices)
         if self.state == INITIALISING:
@@ -449,7 +450,7 @@ class VisualOdometry:
         self._mapped_at_kf = int(tr.mapped.sum())
         self._rebase(cur)
         self._append_new_rows(kf1)
-        self._relocaliser.remember(kf1.id, cur.image, tr.track_id, tr.uv_d)
+        self._relocaliser.remember(kf1.id, cur.image, cur.grey, tr.track_id, tr.uv_d)
         self._init = None
         return True
 
@@ -606,7 +607,7 @@ class VisualOdometry:
                 self._pending = _PendingBA(kf.id, cur.index, cur.timestamp, kf.T_cw.copy(), problem)
         self._rebase(cur)
         self._append_new_rows(kf)
-        self._relocaliser.remember(kf.id, cur.image, tr.track_id, tr.uv_d)
+        self._relocaliser.remember(kf.id, cur.image, cur.grey, tr.track_id, tr.uv_d)
 
     def _after_local_ba(self, kf, ba: Optional[lm.LocalBAResult]) -> int:
         """What follows keyframe `kf`'s local BA (or its absence, ba None): statistics, point
@@ -675,7 +676,7 @@ class VisualOdometry:
         if self._pending is not None:  # the BA of the last keyframe before the loss
             self._apply_pending_timed()
         t0 = time.perf_counter()
-        found = self._relocaliser.relocalise(cur.image, self.map, self._predict(cur.index))
+        found = self._relocaliser.relocalise(cur.image, cur.grey, self.map, self._predict(cur.index))
         self.timings["relocalise"] += time.perf_counter() - t0
         self.counters["relocalisation_attempts"] += 1
         if found is None:
