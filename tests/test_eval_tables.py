@@ -103,6 +103,12 @@ def test_long_form_csv_has_one_line_per_run(tmp_path):
     assert rows[0]["valid"] is True and "excluded" in rows[0]
 
 
+def test_std_keeps_its_first_significant_digit():
+    assert tb.std_text(0.00003, 4) == "0.00003" and tb.std_text(0.0123, 4) == "0.0123"
+    assert tb.std_text(0.0, 4) == "0.0000" and tb.std_text(4e-12, 3) == "0.00000000"
+    assert tb._md_cell(tb.Num(0.0421, 0.00003, 4)) == "0.0421 ± 0.00003"
+
+
 def test_latex_escapes_and_math():
     assert tb.tex_escape("MH_01 & 5 % #x ±†") == r"MH\_01 \& 5 \% \#x $\pm$$^\dagger$"
     assert tb._tex_cell(tb.Num(-0.5, 0.1, 2, "best")) == r"\textbf{$-$0.50{\scriptsize\,$\pm$\,0.10}}"

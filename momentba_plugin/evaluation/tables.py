@@ -70,6 +70,14 @@ def decimals_for(values) -> int:
     return int(min(6, max(2, 2 - math.floor(math.log10(min(finite))))))
 
 
+def std_text(std: float, decimals: int) -> str:
+    """`std` with the column's decimals, or with as many more (up to 8) as its first significant digit
+    needs (a spread that rounds to 0.0000 says nothing)."""
+    if std > 0 and math.isfinite(std):
+        decimals = max(decimals, min(8, -math.floor(math.log10(std))))
+    return f"{std:.{decimals}f}"
+
+
 def _rank(nums) -> None:
     """Style the lowest complete mean 'best' and the next distinct one 'second' (ties share)."""
     values = sorted({round(n.mean, n.decimals) for n in nums if not n.dagger and n.mean is not None})
@@ -219,7 +227,7 @@ def _md_cell(cell) -> str:
         return f"{100 * cell.change:+.1f} % [{100 * cell.low:+.1f}, {100 * cell.high:+.1f}]"
     if cell.mean is None:
         return "lost †" if cell.dagger else "–"
-    text = f"{cell.mean:.{cell.decimals}f}" + (f" ± {cell.std:.{cell.decimals}f}" if cell.std is not None else "")
+    text = f"{cell.mean:.{cell.decimals}f}" + (f" ± {std_text(cell.std, cell.decimals)}" if cell.std is not None else "")
     if cell.dagger:
         return f"({text}) †"
     return {"best": f"**{text}**", "second": f"<u>{text}</u>"}.get(cell.style, text)
@@ -266,7 +274,7 @@ def _tex_cell(cell) -> str:
         return r"lost$^\dagger$" if cell.dagger else "--"
     text = _tex_num(cell.mean, cell.decimals)
     if cell.std is not None:
-        text += rf"{{\scriptsize\,$\pm$\,{cell.std:.{cell.decimals}f}}}"
+        text += rf"{{\scriptsize\,$\pm$\,{std_text(cell.std, cell.decimals)}}}"
     if cell.dagger:
         return f"({text})$^\\dagger$"
     return {"best": rf"\textbf{{{text}}}", "second": rf"\underline{{{text}}}"}.get(cell.style, text)
