@@ -28,7 +28,7 @@ def test_kitti_config_stages_times_and_links_images(tmp_path):
     np.testing.assert_allclose(np.loadtxt(staged / "times.txt"), seq.timestamps[:20], atol=1e-6)
     assert config["GLOBAL_PARAMETERS"] == {"kNumMinPointsForNewKf": 20, "kUseLoopClosing": False}
     assert config["SAVE_TRAJECTORY"]["save_trajectory"] is False
-    settings = yaml.safe_load((tmp_path / "settings.yaml").read_text().split("\n", 1)[1])
+    settings = yaml.safe_load((tmp_path / "settings.yaml").read_text())  # pyslam reads it with yaml.load
     cam = seq.camera
     assert (settings["Camera.fx"], settings["Camera.cy"], settings["Camera.width"]) == (cam.fx, cam.cy, cam.width)
     assert settings["FeatureTrackerConfig.nFeatures"] == 1500 and settings["Viewer.on"] == 0

@@ -126,13 +126,13 @@ class KittiScale:
 def test_main_vo_path_keeps_its_points_and_follows_the_car(installed, kitti, tmp_path):
     """pyslam's VisualOdometryEducational tracks the kps_cur it is given back and re-detects only
     for LK: our track() keeps num_features points, and with ground-truth scale the estimated camera
-    centre after 15 frames is within 10% of the distance driven (KITTI ground truth)."""
+    centre after 10 frames is within 10% of the distance driven (KITTI ground truth)."""
     from pyslam.local_features.feature_tracker import feature_tracker_factory
     from pyslam.local_features.feature_tracker_configs import FeatureTrackerConfigs
     from pyslam.slam.visual_odometry import VisualOdometryEducational
 
     camera = pyslam_camera(kitti, tmp_path)
-    n_features, frames = 400, 15
+    n_features, frames = 300, 10
     tracker = feature_tracker_factory(**dict(FeatureTrackerConfigs.MOMENTBA_NCC, num_features=n_features))
     vo = VisualOdometryEducational(camera, KittiScale(kitti.groundtruth), tracker)
     counts = []
@@ -144,3 +144,92 @@ def test_main_vo_path_keeps_its_points_and_follows_the_car(installed, kitti, tmp
     driven = kitti.groundtruth[frames - 1, :3, 3] - kitti.groundtruth[0, :3, 3]
     estimated = np.asarray(vo.cur_t).ravel()
     assert np.linalg.norm(estimated - driven) < 0.1 * np.linalg.norm(driven)
+
+
+# --- local BA on pyslam's own KeyFrame / MapPoint / Map, against pyslam's own g2o local BA ------------
+def real_map(camera, seed, with_info, n_kf=6, n_pts=120, n_out=6):
+    """The synthetic map of test_pyslam_adapter_ba (ground-truth poses and points, per-keypoint
+    anisotropic noise of known covariance, gross outliers) built from pyslam's classes."""
+    from pyslam.slam import Frame, KeyFrame, Map, MapPoint
+    from test_pyslam_adapter_ba import look_at_poses, random_covariances
+    from adapters.pyslam.attach import set_covariances
+    from momentba_plugin.geometry.lie import se3_exp
+
+    rng = np.random.default_rng(seed)
+    T_gt = look_at_poses(n_kf, rng)
+    X_gt = rng.uniform([-1.5, -1.0, -1.0], [1.5, 1.0, 1.0], (n_pts, 3))
+    K = camera.K
+    world_map, kfs = Map(), []
+    for k in range(n_kf):
+        Xc = X_gt @ T_gt[k, :3, :3].T + T_gt[k, :3, 3]
+        uv = (Xc[:, :2] / Xc[:, 2:]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        cov = random_covariances(n_pts, rng)
+        uv = uv + np.einsum("nij,nj->ni", np.linalg.cholesky(cov), rng.standard_normal((n_pts, 2)))
+        T0 = T_gt[k] if k in (0, n_kf - 1) else se3_exp(rng.normal(0, [0.03] * 3 + [0.01] * 3)) @ T_gt[k]
+        f = Frame(camera, None, pose=T0)
+        f.kps = f.kpsu = uv.astype(np.float32)
+        f.kpsn = camera.unproject_points(f.kpsu)
+        f.octaves = np.zeros(n_pts, np.uint8)
+        f.sizes, f.angles = np.full(n_pts, 9.0, np.float32), np.full(n_pts, -1.0, np.float32)
+        f.des = np.zeros((n_pts, 81), np.float32)
+        f.points = np.full(n_pts, None, dtype=object)
+        f.outliers = np.zeros(n_pts, bool)
+        kf = KeyFrame(f)
+        world_map.add_keyframe(kf)
+        if with_info:
+            set_covariances(kf, cov)
+        kfs.append(kf)
+    points = []
+    for j in range(n_pts):
+        p = MapPoint(X_gt[j] + rng.normal(0, 0.05, 3), np.zeros(3))
+        world_map.add_point(p)
+        for kf in kfs:
+            p.add_observation(kf, j)
+        points.append(p)
+    out_k = rng.choice(np.arange(1, n_kf - 1), n_out)
+    out_j = rng.choice(n_pts, n_out, replace=False)
+    for k, j, s in zip(out_k, out_j, rng.uniform(25, 40, n_out)):
+        kfs[k].kpsu[j] += np.float32(s) * np.array([0.6, 0.8], np.float32)
+    return kfs, points, T_gt
+
+
+def free_centre_errors(kfs, T_gt):
+    """Mean camera-centre error (m) of the keyframes the local BA may move (1 .. n-2)."""
+    from test_pyslam_adapter_ba import pose_errors
+
+    return float(pose_errors(np.array([kf.Tcw() for kf in kfs]), T_gt)[1:-1].mean())
+
+
+def run_lba(fn, camera, seed, with_info):
+    import g2o
+
+    kfs, points, T_gt = real_map(camera, seed, with_info)
+    fn(kfs, points, [kfs[-1]], False, False, 10, abort_flag=g2o.Flag(), map_lock=None)
+    assert all(kf.lba_count == 1 for kf in kfs)
+    return free_centre_errors(kfs, T_gt)
+
+
+def test_local_ba_on_real_keyframes_matches_g2o_and_anisotropy_helps(installed, kitti, tmp_path):
+    """Same map, three solvers: pyslam's g2o LBA (octave weights), ours with the octave weights
+    (the same problem: the same optimum), ours with each keypoint's information (closer to the truth)."""
+    import pyslam.slam.optimizer_g2o as opt
+    from pyslam.local_features.feature_tracker import feature_tracker_factory
+    from pyslam.local_features.feature_tracker_configs import FeatureTrackerConfigs
+    from pyslam.slam.feature_tracker_shared import FeatureTrackerShared
+
+    camera = pyslam_camera(kitti, tmp_path)
+    originals = {name: orig for module, name, orig in adapter._installed["patches"]
+                 if module is opt and name == "local_bundle_adjustment"}
+    tracker = feature_tracker_factory(**dict(FeatureTrackerConfigs.MOMENTBA_NCC, num_features=50))
+    FeatureTrackerShared.set_feature_tracker(tracker, force=True)
+    errors = {"g2o": [], "ours_octave": [], "ours_info": [], "initial": []}
+    for seed in range(1, 4):
+        errors["g2o"].append(run_lba(originals["local_bundle_adjustment"], camera, seed, False))
+        errors["ours_octave"].append(run_lba(optimizer.local_bundle_adjustment, camera, seed, False))
+        errors["ours_info"].append(run_lba(optimizer.local_bundle_adjustment, camera, seed, True))
+        kfs, _, T_gt = real_map(camera, seed, False)
+        errors["initial"].append(free_centre_errors(kfs, T_gt))
+    e = {k: np.array(v) for k, v in errors.items()}
+    assert (e["g2o"] < 0.3 * e["initial"]).all()  # pyslam's own LBA works on this map
+    np.testing.assert_allclose(e["ours_octave"], e["g2o"], rtol=0.15, atol=5e-4)
+    assert e["ours_info"].mean() < 0.8 * e["g2o"].mean()

@@ -140,8 +140,7 @@ def write_pyslam_config(seq, args, work: Path, n_frames: int, params: dict) -> P
     section = pyslam_dataset(seq, Path(args.dataset), work, n_frames)
     dt = np.diff(seq.timestamps[: max(n_frames, 2)])
     fps = 1.0 / float(np.median(dt)) if len(dt) and np.median(dt) > 0 else 10.0
-    (work / "settings.yaml").write_text("%YAML:1.0\n" + yaml.safe_dump(camera_settings(seq.camera, args.num_features,
-                                                                                      fps)))
+    (work / "settings.yaml").write_text(yaml.safe_dump(camera_settings(seq.camera, args.num_features, fps)))
     config = dict(DATASET=dict(type=next(iter(section))), **section,
                   SYSTEM_STATE=dict(load_state=False, folder_path=str(work / "state")),
                   SAVE_TRAJECTORY=dict(save_trajectory=False, format_type="tum", output_folder=str(work / "metrics"),
