@@ -13,7 +13,8 @@ truth of a keypoint p of A is H p in B, exact (B is an interpolated warp of A). 
 own keypoints in A (`--features`) and tracks them into B with no prediction (search centre = p), as
 between consecutive frames.
 
-Per tracker, over the keypoints whose truth lies inside B (8 px margin):
+A --weights folder trained with learn_sigma_w / learn_eig_min is run with those learned values
+(`trained_covariance`). Per tracker, over the keypoints whose truth lies inside B (8 px margin):
 - valid: the share the tracker keeps (its forward-backward / score / border gates);
 - within 3 px: the share of the valid tracks with |e| <= 3 px (e = match - truth, px), and of all;
 - in 95 % ellipse: the share of the valid tracks with e^T Sigma^-1 e <= 5.991 (chi^2_2; target 0.95);
@@ -109,15 +110,28 @@ def summarise(tracks: list[dict]) -> dict:
     return out
 
 
+def trained_covariance(weights) -> dict:
+    """The covariance settings a weights folder's training learned besides tau (`sigma_w` px, `eig_min`
+    px^2, where its config had learn_sigma_w / learn_eig_min), as tracker options; {} otherwise. (The
+    tracker takes only tau from the weights; these it must be given.)"""
+    from momentba_plugin.frontend.learned import load_network
+
+    meta = load_network(weights)[1]
+    trained, training = meta.get("covariance_as_trained", {}), meta.get("training", {})
+    return {k: float(trained[k]) for k in ("sigma_w", "eig_min") if training.get(f"learn_{k}") and k in trained}
+
+
 def evaluate(names, pairs, *, weights=None, features=1000) -> dict:
-    """{tracker name: summary} over `pairs` (`held_out_pairs`); weights: learned weights folder (None: shipped)."""
+    """{tracker name: summary} over `pairs` (`held_out_pairs`); weights: learned weights folder (None:
+    shipped), with its `trained_covariance`."""
     report = {}
     for name in names:
         kind, options = TRACKERS[name]
         if kind == "learned" and weights is not None:
-            options = {**options, "weights": str(weights)}
+            options = {**options, "weights": str(weights), **trained_covariance(weights)}
         tracker = SimilarityTracker(kind, num_features=features, **options)
-        report[name] = {"tau": tracker.tau, **summarise([pair_tracks(tracker, a, b, H) for _, a, b, H in pairs])}
+        report[name] = {"tau": tracker.tau, "sigma_w": tracker.options.sigma_w, "eig_min": tracker.options.eig_min,
+                        **summarise([pair_tracks(tracker, a, b, H) for _, a, b, H in pairs])}
     return report
 
 
@@ -128,11 +142,12 @@ def print_table(report: dict, title: str) -> None:
             ("NEES mean, <= 3 px", "nees_mean_inliers"),
             ("DAC Spearman", "dac_spearman"), ("DAC Spearman, <= 3 px", "dac_spearman_inliers")]
     print(f"\n### {title}\n")
-    print("| tracker | tau | tracks | " + " | ".join(c for c, _ in cols) + " |")
-    print("|" + " --- |" * (3 + len(cols)))
+    print("| tracker | tau | sigma_w px | eig_min px^2 | tracks | " + " | ".join(c for c, _ in cols) + " |")
+    print("|" + " --- |" * (5 + len(cols)))
     for name, r in report.items():
         cells = [f"{r[k]:.3f}" if isinstance(r.get(k), float) else "-" for _, k in cols]
-        print(f"| {name} | {r['tau']:.4g} | {r['tracks']} | " + " | ".join(cells) + " |")
+        print(f"| {name} | {r['tau']:.4g} | {r['sigma_w']:.3g} | {r['eig_min']:.3g} | {r['tracks']} | "
+              + " | ".join(cells) + " |")
 
 
 def main(argv=None) -> int:

@@ -70,3 +70,20 @@ def test_script_runs_on_two_pairs(rp, frames, tmp_path, capsys):
         assert r["within_3px_of_valid"] > 0.8  # mild homographies of textured frames: mostly right
         assert 0.0 <= r["in95"] <= 1.0 and np.isfinite(r["nees_median"])
     assert "| learned |" in capsys.readouterr().out
+
+
+def test_learned_covariance_settings_of_trained_weights_are_used(rp, tmp_path):
+    """A weights folder whose training learned eig_min (not sigma_w) is run with that eig_min only;
+    the shipped weights learned neither."""
+    import shutil
+    from importlib import resources
+
+    import yaml
+    shipped = resources.files("momentba_plugin.weights")
+    assert rp.trained_covariance(None) == {}
+    meta = yaml.safe_load((shipped / "descriptor_net.yaml").read_text())
+    meta["training"].update(learn_eig_min=True, learn_sigma_w=False)
+    meta["covariance_as_trained"] = {"tau": 0.01, "sigma_w": 11.0, "eig_min": 0.07}
+    shutil.copy(shipped / "descriptor_net.pt", tmp_path / "descriptor_net.pt")
+    (tmp_path / "descriptor_net.yaml").write_text(yaml.safe_dump(meta))
+    assert rp.trained_covariance(tmp_path) == {"eig_min": 0.07}
