@@ -37,6 +37,14 @@ def _write(tmp_path, text, name="exp.yaml"):
     ("sequences: [{path: 'synthetic:room:5'}]\ndelta: 0\n", "delta"),
     ("sequences: [{path: 'synthetic:room:5'}]\nvo_config: {tracking: {min_inlers: 3}}\n", "tracking.min_inlers"),
     ("frontends: [ncc]\n", "sequences"),
+    ("sequences: [{path: 'synthetic:room:5'}]\nrotation_unit: [deg, rad]\n", "rotation_unit"),
+    ("sequences: [{path: 'synthetic:room:5'}]\nrepeats: 0\n", "repeats"),
+    ("sequences: [{path: 'synthetic:room:5'}]\nmin_tracked_fraction: 1.5\n", "min_tracked_fraction"),
+    ("sequences: [{path: 'synthetic:room:5'}]\nreferences: [opencv, colmap]\n", "references"),
+    ("sequences: [{path: 'synthetic:room:5'}]\ntables: [paper, figure]\n", "tables"),
+    ("sequences: [{glob: '/data/*/Hard/P*'}]\n", "sequences[0].glob"),
+    ("sequences: [{path: a, glob: '*'}]\n", "sequences[0]"),
+    ("root: $MOMENTBA_SURELY_UNSET_VAR\nsequences: [a]\n", "MOMENTBA_SURELY_UNSET_VAR"),
 ])
 def test_bad_experiment_names_file_and_key(tmp_path, text, key):
     path = _write(tmp_path, text, "bad_exp.yaml")
@@ -264,3 +272,16 @@ def test_sigterm_ends_the_experiment_after_the_current_run(tmp_path):
     assert [(r["method"], r["status"], r["valid"]) for r in rows] == [("ncc constant", "interrupted", False)]
     assert not (out / "tiny_hospital" / "ncc_anisotropic").exists()
     assert "run interrupted" in (out / "results.md").read_text()
+
+
+def test_ray_backend_without_ray_names_the_extra(tmp_path, monkeypatch, capsys):
+    import sys
+
+    from momentba_plugin.evaluation.backends import run_jobs
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    jobs = plan_jobs(load_experiment(_write(tmp_path, f"sequences: ['{SEQ}']\n")), tmp_path / "o")
+    with pytest.raises(ConfigError, match=r"momentba\[distributed\]"):
+        run_jobs(jobs, backend="ray")
+    assert main(["eval", str(tmp_path / "exp.yaml"), "--out", str(tmp_path / "o"), "--repeats", "0"]) == 2
+    assert "--repeats" in capsys.readouterr().err

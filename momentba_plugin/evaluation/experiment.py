@@ -276,7 +276,10 @@ def experiment_from_dict(data, source: str = "<dict>", base_dir=None, root=None)
     if "tables" in data:
         exp.tables = _names(data["tables"], "tables", TABLES, source)
     if "rotation_unit" in data:
-        (exp.rotation_unit,) = _names(data["rotation_unit"], "rotation_unit", ROTATION_UNITS, source)
+        unit = data["rotation_unit"]
+        if unit not in ROTATION_UNITS:
+            raise ConfigError(f"{source}: key 'rotation_unit' expects one of {', '.join(ROTATION_UNITS)}, got {unit!r}")
+        exp.rotation_unit = unit
     vo = data.get("vo_config")
     if isinstance(vo, str):
         exp.vo_config_file = _resolve(vo, base)
