@@ -27,8 +27,8 @@ CSV_COLUMNS = ("sequence_name", "sequence", "method", "frontend", "covariance", 
                "valid", "excluded", "reused", "frames_total", "frames_tracked", "tracked_fraction", "t_rel",
                "r_rel", "ate", "pairs", "delta", "fps", "run_dir")
 UNIT_FACTOR = {"deg": 1.0, "rad": math.pi / 180.0}
-SYMBOL = {"md": {"t_rel": "t_rel", "r_rel": "r_rel"},
-          "tex": {"t_rel": r"$t_\mathrm{rel}$", "r_rel": r"$r_\mathrm{rel}$"}}
+#: LaTeX column heads of the statistics
+TEX_SYMBOL = {"t_rel": r"$t_\mathrm{rel}$", "r_rel": r"$r_\mathrm{rel}$"}
 
 
 @dataclass
@@ -291,9 +291,7 @@ def to_latex(table: Table, label: str) -> str:
             rules.append(rf"\cmidrule(lr){{{i}-{i + span - 1}}}")
             i += span
         head += [" & ".join(parts) + r" \\", " ".join(rules)]
-        subs = [SYMBOL["tex"].get(c, tex_escape(c)) for c in table.columns]
-    else:
-        subs = [SYMBOL["tex"].get(c, tex_escape(c)) for c in table.columns]
+    subs = [TEX_SYMBOL.get(c, tex_escape(c)) for c in table.columns]
     head.append(" & ".join([tex_escape(table.first)] + subs) + r" \\")
     body = [" & ".join([tex_escape(r[0])] + [_tex_cell(c) for c in r[1:]]) + r" \\" for r in table.rows]
     notes = [tex_escape(note) for note in table.notes]
