@@ -16,7 +16,10 @@ tracker does (`frontend.correlation`), and minimises
 where Sigma is the moment covariance of softmax(C / tau_cov) about the sub-pixel peak mu
 (`covariance.moment_covariance` with window sigma_w and eigenvalues clamped to [eig_min, eig_max]
 px^2, the tracker's settings), e the true position minus mu (px), over the tracks whose peak is
-within 3 px of the truth (gross errors are the robust kernel's business, as in the tau calibration):
+within `nll_max_error_px` (3) px of the truth (gross errors are the robust kernel's business, as in the
+tau calibration; but a gated NLL never sees the gross errors, so with learn_sigma_w it narrows
+the window, which caps Sigma of exactly those: measured, sigma_w 15 -> 2.1 px and Sigma no longer
+ranking the error of the valid tracks):
 the Gaussian negative log-likelihood of the truth, up to the constant log 2 pi. tau_train (the
 classifier's sharpness) and tau_cov (the covariance's scale, the tau the tracker is given when
 `tau_from` is 'nll') are separate learned parameters (log-parameterised): with one shared tau the
@@ -75,7 +78,8 @@ class TrainConfig:
     weights folder (`frontend.learned.load_network`) to start the network from (None: random init;
     tau_cov_init None then takes that folder's tau); real_images: folder of real grey frames
     (`train.handheld`; None: no real pairs); real_fraction: share of real pairs in a batch;
-    blur_px / blur_prob: their motion-blur augmentation (px, probability per image)."""
+    blur_px / blur_prob: their motion-blur augmentation (px, probability per image); nll_max_error_px:
+    the NLL covers the tracks whose argmax lies within this distance of the truth (px; .inf: all)."""
 
     steps: int = 3000
     seed: int = 0
@@ -98,6 +102,7 @@ class TrainConfig:
     blur_prob: float = 0.5
     score_weight: float = 0.2
     nll_weight: float = 0.1
+    nll_max_error_px: float = 3.0
     eig_min: float = TrackerOptions.eig_min  # the covariance settings the tracker uses (px², px)
     eig_max: float = TrackerOptions.eig_max
     sigma_w: float = TrackerOptions.sigma_w
@@ -278,7 +283,8 @@ def batch_loss(model: Trainee, cfg: TrainConfig, pairs, offsets):
     score_at = bilinear_sample(score_flat, pa, STRIDE, (mh, mw), base_a)[:, 0]
     bce = F.binary_cross_entropy_with_logits(score_at, reliable)
     tau_cov = model.log_tau_cov.exp()
-    nll = moment_nll(resp / tau_cov, torch.from_numpy(win.valid), pb - win.origin + cfg.radius, err <= 3.0,
+    nll = moment_nll(resp / tau_cov, torch.from_numpy(win.valid), pb - win.origin + cfg.radius,
+                     err <= cfg.nll_max_error_px,
                      sigma_w=model.log_sigma_w.exp() if cfg.learn_sigma_w else cfg.sigma_w,
                      eig_min=model.log_eig_min.exp() if cfg.learn_eig_min else cfg.eig_min, eig_max=cfg.eig_max) \
         if cfg.nll_weight > 0 else resp.new_zeros(())
