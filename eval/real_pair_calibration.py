@@ -1,7 +1,7 @@
 """Tracking and covariance calibration on held-out REAL image pairs with exact truth.
 
     .venv/bin/python eval/real_pair_calibration.py [--trackers learned learned-norefine ncc]
-        [--weights DIR] [--pairs 40] [--seed 0] [--features 1000] [--folder FRAMES] [--json OUT]
+        [--weights DIR] [--pairs 40] [--seed 0] [--features 1000] [--folder FRAMES] [--json OUT] [--eig-min X]
 
 Pairs: the validation block of the handheld clip (`train.handheld.split_frames`: frames 392-471 of
 ../shared/data/handheld_unlabelled/images, never trained on), `--pairs` frames spread evenly over it.
@@ -22,7 +22,9 @@ A --weights folder trained with learn_sigma_w / learn_eig_min is run with those 
   NEES the training's NLL and the NEES calibration of tau drive to 2);
 - Spearman: the DAC check of `covariance_quality.dac_check` (10 equal-count bins by lambda_max,
   predicted sqrt(mean lambda_max) vs RMS error along the major axis), over the valid tracks and over
-  the valid tracks within 3 px (a few gross errors decide a bin's RMS).
+  the valid tracks within 3 px (a few gross errors decide a bin's RMS);
+- at eig_min: the share of the valid tracks within 3 px whose minor eigenvalue is the clamp's floor
+  (where the floor, not the response, sets Sigma). --eig-min X reruns with another floor (a diagnostic).
 Prints a markdown table; --json writes every number. Nothing here is used to choose settings of
 the shipped trackers on the test clips (KITTI, TartanAir): this is the handheld clip's held-out block.
 """
@@ -81,8 +83,9 @@ def pair_tracks(tracker: SimilarityTracker, image_a, image_b, H_ab) -> dict:
     return {"e": res.kps - truth, "cov": res.cov, "valid": res.valid.copy()}
 
 
-def summarise(tracks: list[dict]) -> dict:
-    """The statistics of the module docstring over the tracks of all pairs."""
+def summarise(tracks: list[dict], eig_min: float | None = None) -> dict:
+    """The statistics of the module docstring over the tracks of all pairs; with eig_min (px^2) also
+    the share of the valid tracks within 3 px whose minor eigenvalue sits at that floor."""
     e = np.concatenate([t["e"] for t in tracks])
     cov = np.concatenate([t["cov"] for t in tracks])
     valid = np.concatenate([t["valid"] for t in tracks])
@@ -107,6 +110,8 @@ def summarise(tracks: list[dict]) -> dict:
         "dac_spearman": rho, "dac_spearman_inliers": rho_inl,
         "dac_pred_sigma_inliers": pred.round(3).tolist(), "dac_rms_error_inliers": meas.round(3).tolist(),
     })
+    if eig_min is not None:
+        out["at_floor_inliers"] = float(np.mean(lam[inl, 0] <= eig_min * (1 + 1e-6)))
     return out
 
 
@@ -121,17 +126,18 @@ def trained_covariance(weights) -> dict:
     return {k: float(trained[k]) for k in ("sigma_w", "eig_min") if training.get(f"learn_{k}") and k in trained}
 
 
-def evaluate(names, pairs, *, weights=None, features=1000) -> dict:
+def evaluate(names, pairs, *, weights=None, features=1000, overrides=None) -> dict:
     """{tracker name: summary} over `pairs` (`held_out_pairs`); weights: learned weights folder (None:
-    shipped), with its `trained_covariance`."""
+    shipped), with its `trained_covariance`; overrides: tracker options for every tracker (diagnostics)."""
     report = {}
     for name in names:
         kind, options = TRACKERS[name]
         if kind == "learned" and weights is not None:
             options = {**options, "weights": str(weights), **trained_covariance(weights)}
+        options = {**options, **(overrides or {})}
         tracker = SimilarityTracker(kind, num_features=features, **options)
         report[name] = {"tau": tracker.tau, "sigma_w": tracker.options.sigma_w, "eig_min": tracker.options.eig_min,
-                        **summarise([pair_tracks(tracker, a, b, H) for _, a, b, H in pairs])}
+                        **summarise([pair_tracks(tracker, a, b, H) for _, a, b, H in pairs], tracker.options.eig_min)}
     return report
 
 
@@ -140,7 +146,8 @@ def print_table(report: dict, title: str) -> None:
             ("within 3 px (all)", "within_3px_of_all"), ("median err px", "median_error_px"),
             ("in 95 % ellipse", "in95"), ("in 95 %, <= 3 px", "in95_inliers"), ("NEES median", "nees_median"),
             ("NEES mean, <= 3 px", "nees_mean_inliers"),
-            ("DAC Spearman", "dac_spearman"), ("DAC Spearman, <= 3 px", "dac_spearman_inliers")]
+            ("DAC Spearman", "dac_spearman"), ("DAC Spearman, <= 3 px", "dac_spearman_inliers"),
+            ("at eig_min, <= 3 px", "at_floor_inliers")]
     print(f"\n### {title}\n")
     print("| tracker | tau | sigma_w px | eig_min px^2 | tracks | " + " | ".join(c for c, _ in cols) + " |")
     print("|" + " --- |" * (5 + len(cols)))
@@ -159,12 +166,15 @@ def main(argv=None) -> int:
     ap.add_argument("--features", type=int, default=1000, help="keypoints per image A")
     ap.add_argument("--folder", default=str(FRAMES), help="real frames (the handheld clip's images/)")
     ap.add_argument("--json", default=None, help="write the report as JSON here")
+    ap.add_argument("--eig-min", type=float, default=None,
+                    help="diagnostic: this eigenvalue floor (px^2) for every tracker (numbers so chosen are no longer held out)")
     args = ap.parse_args(argv)
+    overrides = {} if args.eig_min is None else {"eig_min": args.eig_min}
     pairs = held_out_pairs(args.folder, args.pairs, args.seed)
-    report = evaluate(args.trackers, pairs, weights=args.weights, features=args.features)
+    report = evaluate(args.trackers, pairs, weights=args.weights, features=args.features, overrides=overrides)
     print_table(report, f"Held-out real pairs: {len(pairs)} handheld validation frames "
                         f"{pairs[0][0]}-{pairs[-1][0]}, homography truth, seed {args.seed}, weights "
-                        f"{args.weights or 'shipped'}")
+                        f"{args.weights or 'shipped'}" + (f", eig_min {args.eig_min} px^2" if overrides else ""))
     if args.json:
         Path(args.json).write_text(json.dumps({"pairs": len(pairs), "frames": [p[0] for p in pairs],
                                                "seed": args.seed, "weights": args.weights or "shipped",

@@ -57,6 +57,8 @@ def test_summary_is_the_closed_form_on_constructed_tracks(rp):
     assert 0.93 < out["in95"] < 0.97
     assert out["within_3px_of_valid"] == pytest.approx(np.mean(np.linalg.norm(e[valid], axis=1) <= 3.0))
     assert out["dac_spearman"] > 0.9
+    assert rp.summarise([{"e": e, "cov": cov, "valid": valid}], eig_min=0.09)["at_floor_inliers"] == pytest.approx(
+        np.mean(s[valid][np.linalg.norm(e[valid], axis=1) <= 3.0] == 0.3))
 
 
 def test_script_runs_on_two_pairs(rp, frames, tmp_path, capsys):
