@@ -104,16 +104,18 @@ def test_relocalisation_is_deterministic():
         np.testing.assert_array_equal(a, b)
 
 
-def test_a_long_loss_starts_a_new_map_placed_from_the_last_poses():
-    # 20 blank frames, the map given up after 5 failed ones: a new map initialised after the gap,
-    # placed by extrapolating the last good poses and scaled by their median speed
-    cfg = {**CFG, "relocalisation": {"max_lost_frames": 5}}
-    world, seq, vo = _run_with_blank_frames(blank=range(60, 80), cfg=cfg)
+@pytest.mark.parametrize("wait", [5, 20])
+def test_a_new_map_replaces_the_lost_one_only_after_max_lost_frames(wait):
+    # relocalisation made impossible (min_inliers above any match count): the initialisation that
+    # runs beside it (restarted at 63, the first frame after the blank ones) may build its map
+    # only once `wait` frames failed to relocalise (60, 61, ...); the frames waited are back-filled
+    cfg = {**CFG, "relocalisation": {"max_lost_frames": wait, "min_inliers": 10 ** 6}}
+    world, seq, vo = _run_with_blank_frames(cfg=cfg)
     _, T, idx = vo.trajectory
     assert vo.counters["new_maps"] == 1 and len(vo.maps) == 2 and vo.relocalised_frames == []
-    assert vo.maps[1]["anchor"] == "extrapolated" and vo.maps[1]["start_frame"] == 80
-    assert vo.counters["relocalisation_attempts"] == 5
-    assert not set(idx.tolist()) & set(range(60, 80)) and idx[-1] == 109
+    assert vo.maps[1]["anchor"] == "extrapolated" and vo.maps[1]["start_frame"] == 63
+    assert vo.maps[1]["initialised_at"] >= 60 + wait - 1  # the wait-th failed frame may build it
+    assert set(range(110)) - set(idx.tolist()) == {60, 61, 62}
 
 
 def test_without_relocalisation_a_new_map_starts_at_the_loss():

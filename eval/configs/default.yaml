@@ -48,7 +48,7 @@ mapping:
   pipelined_ba: false
   ba_worker: process
 relocalisation:
-  max_lost_frames: 40
+  max_lost_frames: 10
   keyframes: 3
   min_inliers: 30
   min_variance_px2: 4.0

@@ -148,12 +148,14 @@ class MappingConfig:
 class RelocalisationConfig:
     """After a loss (fewer than tracking.min_inliers pose inliers) the map is kept and each new
     frame is matched against the newest keyframes (vo/relocalisation.py): tracker from the
-    keyframe's keypoints, PnP + RANSAC on their map points, pose-only on the matches. A new map is
-    started only after ``max_lost_frames`` frames failed in a row."""
+    keyframe's keypoints, PnP + RANSAC on their map points, pose-only on the matches. The
+    initialisation of a new map runs beside it (vo/odometry.py) and may replace the map only after
+    ``max_lost_frames`` frames failed to relocalise."""
 
-    #: failed frames in a row before the map is given up and a new one initialised (placed from the
-    #: last good poses at their median speed); 0: a new map at once, without relocalisation
-    max_lost_frames: int = 40
+    #: frames that failed to relocalise before a new map may replace the lost one (placed from the
+    #: last good poses at their median speed; the frames waited are back-filled while the new
+    #: map's reference keeps its tracks); 0: a new map at once, without relocalisation
+    max_lost_frames: int = 10
     #: newest keyframes (still in the map) tried per frame, newest first
     keyframes: int = 3
     #: PnP inliers and then pose-only inliers (chi^2 2 dof <= tracking.huber) that accept a

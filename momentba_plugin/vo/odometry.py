@@ -10,15 +10,18 @@ frame), with search centres from the predicted pose: mapped tracks at their poin
 projection, candidates at their last position moved by the predicted motion at the median depth.
 
 When tracking is lost (fewer than ``tracking.min_inliers`` pose inliers) the state becomes LOST and
-the map is kept: that frame and each following one is matched against the newest keyframes
+the map is kept: that frame and each following one is matched against the newest keyframes first
 (vo/relocalisation.py: tracker from the keyframe's keypoints, PnP + RANSAC, pose-only). A
 relocalised frame becomes a keyframe of the same map (same scale) and tracking resumes from it.
-After ``relocalisation.max_lost_frames`` failed frames in a row (0: at once, without trying) the
-map is given up: a new initialisation starts (from the last tracked frame when that is the
-previous one, else from the current frame), and the new map is placed at that frame's pose
-(extrapolated from the last good poses) with the scale chosen so the first new motion has the
+Beside it, the initialisation of a possible new map runs from the last tracked frame (its
+tracks followed frame by frame; a reference that loses its tracks is replaced by the current
+frame), but its two-view step is tried only once ``relocalisation.max_lost_frames`` frames failed
+to relocalise (0: no relocalisation, a new initialisation at once). When it succeeds the old map
+is given up, and the new map is placed at its reference frame's pose (the last tracked pose, or
+extrapolated from the last good poses) with the scale chosen so the first new motion has the
 median speed of the last tracked steps. Frames between a reference and the frame that initialises
-get their poses afterwards (pose-only against the new map), so they are not lost.
+get their poses afterwards (pose-only against the new map), so waiting costs no frames while the
+reference keeps its tracks.
 
 Local BA: synchronous by default (inside the keyframe step). With ``mapping.pipelined_ba`` the
 keyframe step inserts the keyframe, triangulates, copies the BA window out (`prepare_local_ba`) and
@@ -380,6 +383,8 @@ class VisualOdometry:
             self.counters["init_restarts"] += 1
             self._start_init(cur, self._anchor_at(cur.index))
             return
+        if self.state == LOST and self._failed_relocalisations < self.config.relocalisation.max_lost_frames:
+            return  # the lost map may still relocalise: a new map only after max_lost_frames failures
         rows = np.searchsorted(st.track_id, self.tracks.track_id)
         t0 = time.perf_counter()
         info_ref = floored_information(st.cov[rows], cfg.min_variance_px2)
@@ -442,6 +447,8 @@ class VisualOdometry:
         if not (np.median(z) > 0):
             return False
         self._to_world(m, st, cur, 1.0 / np.median(z))
+        if self.state == LOST:
+            self._give_up_map(cur)
         self.map = m
         tr.point_id = kf1.point_id.copy()
         self._backfill(st, kf0, kf1)
@@ -658,8 +665,9 @@ class VisualOdometry:
         self._T_last = kf.T_cw
 
     def _lost(self, cur: _Frame, reason: str) -> None:
-        """Tracking failed at `cur`: keep the map and try to relocalise from this frame on (or give
-        the map up at once with ``relocalisation.max_lost_frames`` 0)."""
+        """Tracking failed at `cur`: keep the map, start the initialisation of a possible new one
+        from the last tracked frame, and try to relocalise from this frame on (with
+        ``relocalisation.max_lost_frames`` 0: retire the map and initialise at once)."""
         self.counters["losses"] += 1
         if self.config.relocalisation.max_lost_frames == 0:
             log.info("frame %d: tracking lost (%s)", cur.index, reason)
@@ -668,11 +676,14 @@ class VisualOdometry:
         log.info("frame %d: tracking lost (%s); relocalising", cur.index, reason)
         self.state = LOST
         self._failed_relocalisations = 0
+        self._init = None
+        if self._prev is not None and self._prev.index == self._last_index:
+            self._start_init(self._prev, self._anchor_at(self._last_index))
         self._relocalise(cur)
 
     def _relocalise(self, cur: _Frame) -> None:
-        """One lost frame: relocalise it in the map and resume tracking, or count the failure and
-        give the map up after ``relocalisation.max_lost_frames`` of them."""
+        """One lost frame: relocalise it in the map and resume tracking; else count the failure and
+        run the new map's initialisation step (which builds it once ``max_lost_frames`` failed)."""
         if self._pending is not None:  # the BA of the last keyframe before the loss
             self._apply_pending_timed()
         t0 = time.perf_counter()
@@ -681,15 +692,13 @@ class VisualOdometry:
         self.counters["relocalisation_attempts"] += 1
         if found is None:
             self._failed_relocalisations += 1
-            if self._failed_relocalisations >= self.config.relocalisation.max_lost_frames:
-                log.info("frame %d: not relocalised in %d frames; starting a new map", cur.index,
-                         self._failed_relocalisations)
-                self._new_map(cur)
+            self._initialise(cur)
             return
         log.info("frame %d: relocalised against keyframe %d (%d inliers) after %d failed frames", cur.index,
                  found.kf_id, len(found.point_id), self._failed_relocalisations)
         self.counters["relocalisations"] += 1
         self.relocalised_frames.append(cur.index)
+        self._init = None  # the new map's initialisation is not needed
         tr = self.tracks
         tr.clear()
         tr.add(found.uv_d, found.uv, found.cov)
@@ -703,6 +712,14 @@ class VisualOdometry:
         self.timings["mapping"] += time.perf_counter() - t0
         self._mapped_at_kf = int(tr.mapped.sum())
         self._emit_unless_pending(cur)
+
+    def _give_up_map(self, cur: _Frame) -> None:
+        """The lost map leaves (a new one was initialised at `cur`): its keyframes are retired."""
+        log.info("frame %d: not relocalised in %d frames; a new map replaces the lost one", cur.index,
+                 self._failed_relocalisations)
+        self.counters["new_maps"] += 1
+        self._retire(self.map.keyframe_list())
+        self._relocaliser.forget()
 
     def _new_map(self, cur: _Frame) -> None:
         """Retire the map and initialise anew: from the last tracked frame when it is the previous
