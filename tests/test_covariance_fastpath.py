@@ -23,6 +23,11 @@ OPTS = dict(tau=0.02, sigma_w=15.0, eig_min=0.01, eig_max=400.0)
 #: loses about eps32 * lambda_max on the minor axis (2.7e-5 px^2 measured at lambda_max 400; the
 #: kernel clamps in float64 and is checked against the float64 torch path below)
 SIGMA_TOL = dict(rtol=1e-4, atol=1e-5 + 1e-7 * OPTS["eig_max"])
+#: and per matrix, of its trace: an off-diagonal element is a sum that cancels, so its float32 error
+#: follows the matrix's size, not its own. Measured max |dSigma| / tr(Sigma) between torch (AVX2 or
+#: ATEN_CPU_CAPABILITY=default) and the kernel's AVX2 / SSE2 instances on these cases: 2.8e-6 (the
+#: elementwise SIGMA_TOL alone was exceeded 1.08x by torch-default vs SSE2); 2e-5 leaves 7x
+SIGMA_TRACE_RTOL = 2e-5
 MU_TOL = dict(rtol=0.0, atol=1e-5)  # cells
 
 
@@ -69,8 +74,17 @@ def assert_same_result(ref, got):
     assert torch.equal(ref.flags, got.flags), (ref.flags, got.flags)
     torch.testing.assert_close(got.peak, ref.peak, rtol=0, atol=0, equal_nan=True)
     torch.testing.assert_close(got.mu, ref.mu, **MU_TOL)
-    torch.testing.assert_close(got.Sigma, ref.Sigma, **SIGMA_TOL)
+    assert_sigma_close(got.Sigma, ref.Sigma)
     assert torch.isfinite(got.Sigma).all()
+
+
+def assert_sigma_close(got, ref):
+    """(N, 2, 2) px^2 equal within SIGMA_TOL elementwise plus SIGMA_TRACE_RTOL of each matrix's trace."""
+    assert got.shape == ref.shape and torch.equal(torch.isnan(got), torch.isnan(ref))
+    diff = (got.double() - ref.double()).abs().nan_to_num(0.0)
+    trace = ref.double().diagonal(dim1=1, dim2=2).sum(-1).abs().nan_to_num(0.0)[:, None, None]
+    tol = SIGMA_TOL["atol"] + SIGMA_TOL["rtol"] * ref.double().abs().nan_to_num(0.0) + SIGMA_TRACE_RTOL * trace
+    assert (diff <= tol).all(), f"worst |dSigma| / tolerance {float((diff / tol).max()):.2f}"
 
 
 def random_maps(rng, n, H=41, W=41):
@@ -109,7 +123,7 @@ def test_full_step_equals_torch(monkeypatch, kernel_calls, rng, kind, masked):
         valid[1::3, -int(rng.integers(1, 12)):, :] = False
     ref, got = both(monkeypatch, kernel_calls, lambda: covariance_from_response(C, valid=valid, **OPTS))
     assert_same_result(ref, got)
-    torch.testing.assert_close(got.moment_Sigma, ref.moment_Sigma, **SIGMA_TOL)
+    assert_sigma_close(got.moment_Sigma, ref.moment_Sigma)
     assert kernel_calls[-1] == fastpath.LOCATE | fastpath.MOMENTS  # one fused call
 
 

@@ -13,6 +13,8 @@ from momentba_plugin.frontend.correlation import correlate, correlate_windows, m
 from momentba_plugin.frontend.image import to_grey_float32
 from momentba_plugin.frontend.windows import PaddedMap
 
+pytestmark = pytest.mark.numerics  # float32 correlations: make test-isa re-runs them on SSE-only code paths
+
 
 def texture(h, w, seed):
     """Blurred white noise, 0..1: rich and nowhere periodic, so every true match is unambiguous."""

@@ -9,6 +9,8 @@ from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.image import to_grey_float32
 from momentba_plugin.frontend.ncc_response import NccImage, ncc_maps, ncc_response_maps, response_origin, sample_patches
 
+pytestmark = pytest.mark.numerics  # float32 correlations: make test-isa re-runs them on SSE-only code paths
+
 
 @pytest.fixture(scope="module")
 def images():

@@ -10,6 +10,8 @@ from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend import SimilarityTracker
 from test_frontend import inside, shifted_pair
 
+pytestmark = pytest.mark.numerics  # float32 correlations: make test-isa re-runs them on SSE-only code paths
+
 SHIFT = (3, -1)
 
 
