@@ -100,6 +100,7 @@ def office_on_disk(tmp_path_factory):
     return write_synthetic(render_sequence("office", 32, seed=4), root, progress=False)  # a map from frame 14 on
 
 
+@pytest.mark.numerics  # the ncc tracker on rendered images: make test-isa re-runs it
 def test_a_corrupt_image_file_is_skipped_with_a_warning_naming_it(office_on_disk, tmp_path, caplog):
     broken = tmp_path / "broken"
     import shutil
@@ -118,6 +119,7 @@ def test_a_corrupt_image_file_is_skipped_with_a_warning_naming_it(office_on_disk
     assert {19, 21} <= set(summary["frame_indices"]) and summary["counters"].get("losses", 0) == 0  # tracked across
 
 
+@pytest.mark.numerics  # the ncc tracker on rendered images: make test-isa re-runs it
 def test_a_short_blackout_is_relocalised_in_the_same_map(fr, office_on_disk, tmp_path):
     cfg = config_from_dict({"frontend": {"num_features": 300}})
     row = fr.run_one(office_on_disk, "blackout:4", 20, cfg, tmp_path)
