@@ -187,8 +187,8 @@ def available() -> bool:
 def _select(code: int) -> None:
     """Make instance `code` the one mb_covariance runs (no-op when it already is)."""
     if _state["selected"] != code:
-        with _lock:
-            if _library().mb_select(code) != 0:
+        with _lock:  # (the library is loaded: `_active_code` said so)
+            if _state["lib"].mb_select(code) != 0:
                 raise ConfigError(f"{ENV_ISA}: this CPU does not run kernel instance {code}")
             _state["selected"] = code
 
