@@ -28,4 +28,7 @@ def test_kitti_s1_tracked_and_twice_as_accurate_as_opencv(tmp_path):
     run_sequence(seq, tmp_path, VOConfig(), quiet=True)
     r = evaluate_run(seq, tmp_path)
     assert r["tracked_fraction"] >= 0.95
+    # ncc anisotropic (the default) measured 0.0418 deg/frame with AVX2 and 0.0418 under make test-isa's
+    # SSE-only settings (7e-10 apart; TartanAir P000 cells moved by <= 1.4e-4 relative), so the bound's
+    # 7.7 % headroom is not spent by the instruction set; another CPU was reported 6.7 % off on TartanAir
     assert r["r_rel"] < 0.5 * 0.090
