@@ -434,6 +434,8 @@ def test_unknown_isa_value_is_a_config_error(monkeypatch, rng, value):
 
 
 def test_an_instance_the_cpu_lacks_is_a_config_error(monkeypatch, rng):
+    if not fastpath.supported_instances():
+        pytest.skip("the covariance kernel was built without per-ISA instances (not GCC >= 11 on x86-64)")
     missing = [name for name in fastpath.ISA_CODES if name not in fastpath.supported_instances()]
     if not missing:
         pytest.skip("this CPU runs every kernel instance (sse2, avx2, avx512)")
