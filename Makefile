@@ -57,7 +57,7 @@ test-pyslam:
 	bash -c '$(IN_PYSLAM) python -m pytest -q -p no:cacheprovider tests/test_pyslam_real.py \
 	  tests/test_pyslam_adapter_install.py tests/test_pyslam_adapter_tracker.py tests/test_pyslam_adapter_ba.py'
 	bash -c '$(IN_PYSLAM) python eval/pyslam_e2e.py --dataset $(PYSLAM_DATA)/kitti_odometry \
-	  --out build/pyslam_e2e --frontends orb2 ncc learned --num-features 1000'
+	  --out build/pyslam_e2e --frontends orb2 ncc learned'
 
 # API reference from the docstrings (pdoc, the docs extra) into build/api/ (git-ignored)
 api-docs: $(STAMP)

@@ -209,27 +209,47 @@ def run_lba(fn, camera, seed, with_info):
     return free_centre_errors(kfs, T_gt)
 
 
-def test_local_ba_on_real_keyframes_matches_g2o_and_anisotropy_helps(installed, kitti, tmp_path):
-    """Same map, three solvers: pyslam's g2o LBA (octave weights), ours with the octave weights
-    (the same problem: the same optimum), ours with each keypoint's information (closer to the truth)."""
+def lba_errors(dataset_root, work) -> dict:
+    """Mean free-keyframe centre error (m) per seed: initial, pyslam's g2o LBA (octave weights), ours with
+    the octave weights, ours with each keypoint's information. Run under ``python -O`` (as pyslam
+    runs): pyslam's MapPoint.remove_observation asserts that a point both is and is not in the keyframe."""
+    import pathlib
+
     import pyslam.slam.optimizer_g2o as opt
+    from momentba_plugin.io import load_sequence
     from pyslam.local_features.feature_tracker import feature_tracker_factory
     from pyslam.local_features.feature_tracker_configs import FeatureTrackerConfigs
     from pyslam.slam.feature_tracker_shared import FeatureTrackerShared
 
-    camera = pyslam_camera(kitti, tmp_path)
-    originals = {name: orig for module, name, orig in adapter._installed["patches"]
-                 if module is opt and name == "local_bundle_adjustment"}
+    g2o_lba = opt.local_bundle_adjustment
+    adapter.install()
+    camera = pyslam_camera(load_sequence(dataset_root), pathlib.Path(work))
     tracker = feature_tracker_factory(**dict(FeatureTrackerConfigs.MOMENTBA_NCC, num_features=50))
     FeatureTrackerShared.set_feature_tracker(tracker, force=True)
     errors = {"g2o": [], "ours_octave": [], "ours_info": [], "initial": []}
     for seed in range(1, 4):
-        errors["g2o"].append(run_lba(originals["local_bundle_adjustment"], camera, seed, False))
+        errors["g2o"].append(run_lba(g2o_lba, camera, seed, False))
         errors["ours_octave"].append(run_lba(optimizer.local_bundle_adjustment, camera, seed, False))
         errors["ours_info"].append(run_lba(optimizer.local_bundle_adjustment, camera, seed, True))
         kfs, _, T_gt = real_map(camera, seed, False)
         errors["initial"].append(free_centre_errors(kfs, T_gt))
-    e = {k: np.array(v) for k, v in errors.items()}
+    return errors
+
+
+def test_local_ba_on_real_keyframes_matches_g2o_and_anisotropy_helps(tmp_path):
+    """Same map, three solvers: pyslam's g2o LBA (octave weights), ours with the octave weights
+    (the same problem: the same optimum), ours with each keypoint's information (closer to the truth)."""
+    import json
+    import subprocess
+    import sys
+
+    code = ("import json, sys; sys.path[:0] = ['tests', '.']; import test_pyslam_real as t; "
+            f"print('LBA_ERRORS', json.dumps(t.lba_errors({str(data_path(KITTI))!r}, {str(tmp_path)!r})))")
+    run = subprocess.run([sys.executable, "-O", "-c", code], capture_output=True, text=True, timeout=900,
+                         env=dict(os.environ, PYSLAM_USE_CPP="false"))
+    lines = [line for line in run.stdout.splitlines() if line.startswith("LBA_ERRORS ")]
+    assert run.returncode == 0 and lines, run.stderr[-3000:]
+    e = {k: np.array(v) for k, v in json.loads(lines[-1].split(" ", 1)[1]).items()}
     assert (e["g2o"] < 0.3 * e["initial"]).all()  # pyslam's own LBA works on this map
     np.testing.assert_allclose(e["ours_octave"], e["g2o"], rtol=0.15, atol=5e-4)
     assert e["ours_info"].mean() < 0.8 * e["g2o"].mean()

@@ -19,6 +19,9 @@ Written to OUT: ``trajectory.txt`` (TUM, ``T_wc``, the frames pyslam tracked, st
 dataset's timestamps), ``groundtruth.txt`` (TUM, same stamps, where the dataset has ground
 truth), ``run.json`` (settings, frames with a pose, the first one, frames after it without a pose,
 calls of the adapted local BA / pose optimisation, seconds, RPE delta 1 with Sim(3) alignment).
+It runs under ``python -O`` as pyslam's scripts do (their shebang; some of pyslam's asserts fail
+in ordinary runs, e.g. ``MapPoint.remove_frame_view`` after ``Frame.clean_outlier_map_points``
+cleared the match), re-executing itself with ``-O`` when started without it.
 An uncaught exception inside pyslam leaves its threads alive, so the process ends with
 ``os._exit`` in every case, after ``--timeout`` seconds at the latest (exit status 124 then).
 """
@@ -253,6 +256,9 @@ def find_pyslam_root(explicit) -> Path:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if __debug__:  # pyslam runs with `python3 -O` (main_slam.py's shebang): some of its asserts do not hold
+        os.execv(sys.executable, [sys.executable, "-O", "-m", "adapters.pyslam.run",
+                                  *(sys.argv[1:] if argv is None else argv)])
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
