@@ -32,3 +32,18 @@ def test_two_runs_of_the_same_input_are_bit_identical(tmp_path):
         assert (here / name).read_bytes() == (fresh / name).read_bytes(), name
     for key in ("frame_indices", "frames_lost", "keyframes", "counters", "covariance"):
         assert runs[0].get(key) == runs[1].get(key), key
+
+
+def test_run_json_names_the_code_paths(monkeypatch):
+    from momentba_plugin.covariance import fastpath
+    from momentba_plugin.vo.runner import versions
+
+    if "sse2" not in fastpath.supported_instances():
+        pytest.skip("the covariance kernel is not built with its SSE2 instance")
+    monkeypatch.delenv(fastpath.ENV_DISABLE, raising=False)
+    monkeypatch.setenv(fastpath.ENV_ISA, "sse2")
+    paths = versions()["code_paths"]
+    assert paths["covariance_kernel"] == "sse2" and paths[fastpath.ENV_ISA] == "sse2"
+    assert paths["torch_cpu"]  # e.g. AVX2, AVX512, DEFAULT
+    monkeypatch.setenv(fastpath.ENV_DISABLE, "1")
+    assert versions()["code_paths"]["covariance_kernel"] == "torch"

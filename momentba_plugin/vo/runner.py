@@ -47,6 +47,23 @@ def versions() -> dict:
            "numpy": np.__version__, "opencv": cv2.__version__}
     if "torch" in sys.modules:
         out["torch"] = sys.modules["torch"].__version__
+    out["code_paths"] = code_paths()
+    return out
+
+
+def code_paths() -> dict:
+    """The instruction-set paths the numbers came from: the covariance kernel's instance ('torch'
+    where the torch code runs), torch's own CPU kernels, and the variables that lowered them
+    (results differ across these in the last float32 digits; see covariance/fastpath.py)."""
+    import torch
+
+    from momentba_plugin.covariance import fastpath
+
+    out = {"covariance_kernel": fastpath.instance() or "torch", "torch_cpu": torch.backends.cpu.get_cpu_capability()}
+    for name in ("ONEDNN_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY", "MKL_ENABLE_INSTRUCTIONS", fastpath.ENV_ISA,
+                 fastpath.ENV_DISABLE):
+        if os.environ.get(name):
+            out[name] = os.environ[name]
     return out
 
 
