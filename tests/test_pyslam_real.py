@@ -215,6 +215,7 @@ def lba_errors(dataset_root, work) -> dict:
     runs): pyslam's MapPoint.remove_observation asserts that a point both is and is not in the keyframe."""
     import pathlib
 
+    import pyslam.config  # noqa: F401  (first: puts pyslam's native modules on sys.path)
     import pyslam.slam.optimizer_g2o as opt
     from momentba_plugin.io import load_sequence
     from pyslam.local_features.feature_tracker import feature_tracker_factory
