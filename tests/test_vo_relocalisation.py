@@ -3,7 +3,9 @@ determinism, and the relocaliser's bookkeeping of candidate keyframes."""
 import numpy as np
 import pytest
 
+from momentba_plugin.errors import ConfigError
 from momentba_plugin.geometry.lie import se3_exp
+from momentba_plugin.vo import config_from_dict
 from momentba_plugin.vo.config import RelocalisationConfig, TrackingConfig
 from momentba_plugin.vo.relocalisation import Relocaliser, pnp_ransac
 from momentba_plugin.vo.simulation import GeometricWorld
@@ -59,3 +61,11 @@ def test_the_relocaliser_keeps_the_newest_keyframes_and_skips_those_gone():
     assert reloc.relocalise(None, np.zeros((8, 8), np.uint8), EmptyMap(), None) is None  # both gone: no tracker call
     reloc.forget()
     assert not reloc._views
+
+
+@pytest.mark.parametrize("key, value", [("max_lost_frames", -1), ("keyframes", 0), ("min_inliers", 0),
+                                        ("ransac_threshold_px", 0.0), ("ransac_confidence", 1.0),
+                                        ("min_variance_px2", -1.0), ("orb_features", 0)])
+def test_relocalisation_settings_outside_their_domain_are_config_errors(key, value):
+    with pytest.raises(ConfigError, match=f"relocalisation.{key}"):
+        config_from_dict({"relocalisation": {key: value}})
