@@ -1,6 +1,6 @@
 # Fine-tuning recipe for the learned tracker on real textures + renders, with the calibrating moment NLL
 # (momentba_plugin/train/descriptors.py). Paths are relative to the repository root; run from there:
-#   nice -n 10 momentba train descriptors --out /tmp/candidate --config eval/configs/train_real_mix.yaml --steps N
+#   nice -n 10 momentba train descriptors --out /tmp/candidate --config eval/training/real_mix.yaml --steps N
 # then compare against the shipped weights on held-out real pairs (never on KITTI / TartanAir):
 #   .venv/bin/python eval/real_pair_calibration.py --weights /tmp/candidate --json /tmp/candidate/real_pairs.json
 init_weights: momentba_plugin/weights       # start from the shipped network
