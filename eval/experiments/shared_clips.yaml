@@ -7,5 +7,7 @@ sequences:
   - {path: ../../../shared/data/euroc_V1_01_micro, name: EuRoC V1_01 micro}
 frontends: [ncc, learned, orb]
 covariances: [constant, anisotropic]
+references: [opencv]                      # the OpenCV two-view VO (evaluation/reference.py), once per clip
+repeats: 3                                 # initialisation / RANSAC seeds 0, 1, 2: mean ± std per cell
 vo_config: ../configs/default.yaml
 delta: 1
