@@ -140,9 +140,13 @@ def test_install_refuses_loaded_cpp_optimizer(fake_pyslam):
 
 def test_install_without_pyslam_names_the_fix(monkeypatch):
     monkeypatch.delenv("PYSLAM_USE_CPP", raising=False)
-    monkeypatch.setitem(sys.modules, "pyslam", None)  # import of pyslam fails
-    with pytest.raises(adapter.PyslamImportError, match="PYTHONPATH"):
-        adapter.install()
+    for name in [n for n in sys.modules if n == "pyslam" or n.startswith("pyslam.")] + ["pyslam"]:
+        monkeypatch.setitem(sys.modules, name, None)  # import of pyslam fails (also where it was imported)
+    try:
+        with pytest.raises(adapter.PyslamImportError, match="PYTHONPATH"):
+            adapter.install()
+    finally:
+        adapter.uninstall()
 
 
 def test_install_imports_pyslam_config_first(fake_pyslam, monkeypatch):
