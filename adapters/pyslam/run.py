@@ -260,6 +260,8 @@ def main(argv=None) -> int:
         os.execv(sys.executable, [sys.executable, "-O", "-m", "adapters.pyslam.run",
                                   *(sys.argv[1:] if argv is None else argv)])
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    # absolute: pyslam's Config joins relative paths with its own repository root
+    args.out, args.dataset = str(Path(args.out).resolve()), str(Path(args.dataset).resolve())
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
