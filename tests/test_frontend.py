@@ -149,7 +149,7 @@ def test_ncc_tracks_known_shifts_small_and_coarse_to_fine(shift):
 
 
 def test_ncc_with_four_levels_tracks_a_shift_over_50_px_on_both_axes():
-    shift = (64, -52)  # lost by the default 3 levels x radius 12 (README "Front-end")
+    shift = (64, -52)  # lost by the default 3 levels x radius 12 (docs/frontend-and-training.md)
     a, b = shifted_pair(shift, h=480, w=640)
     tracker = SimilarityTracker("ncc", num_features=300, levels=4, coarse_radius=8)
     kps = tracker.detect(a)

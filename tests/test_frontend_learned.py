@@ -47,7 +47,7 @@ def test_learned_tracks_known_shifts(tracker, shift):
     err = np.linalg.norm(res.kps - (kps + shift), axis=1)
     assert res.valid.mean() > 0.6
     # 1.5 px, not 1: the stride-2 descriptor maps put matches of an odd displacement half a pixel off
-    # along that axis (median error (-0.5, -0.5) px for (-37, 41), (0.5, 0) for (3, -2); README)
+    # along that axis (median error (-0.5, -0.5) px for (-37, 41), (0.5, 0) for (3, -2); docs/frontend-and-training.md)
     assert np.mean(err[res.valid] <= 1.5) > 0.9
     assert np.isfinite(res.cov).all() and (np.linalg.eigvalsh(res.cov) > 0).all()
 

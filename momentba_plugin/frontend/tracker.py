@@ -67,7 +67,7 @@ class TrackerOptions:
     in that level's px. levels: pyramid levels including full resolution (3: searches reach about
     +-(4+2)*coarse_radius + search_radius = +-92 px in theory, but a 64 x 52 px shift is lost; levels=4
     with coarse_radius=8 tracks it, costs 30% less, and is as accurate on TartanAir, but loses a few
-    55 px tracks on 320x240 images, README "Front-end"). coarse_margin: a coarse level moves the centre
+    55 px tracks on 320x240 images, docs/frontend-and-training.md). coarse_margin: a coarse level moves the centre
     only when its peak beats the response at the current centre by this much (a small motion is not
     thrown onto a repeated pattern far away). fb_radius / fb_threshold: reverse-check window
     half-size (None: search_radius; 8 is as selective, as a wrong forward match moves the reverse
@@ -76,8 +76,8 @@ class TrackerOptions:
     value). sigma_w, eig_min, eig_max: covariance window (px) and eigenvalue clamp (px^2). eig_min
     0.25 px^2 (0.5 px) is the floor of a match's localisation: below it the response shape says more
     about the patch than about the match error, and the VO weighted by the raw, over-confident
-    covariances did worse than constant weights (eval/covariance_ablation.py; README, "Covariance
-    mode in the VO").
+    covariances did worse than constant weights (eval/covariance_ablation.py; docs/experiments.md, "The
+    eigenvalue floor").
     patch_radius: NCC patch half-size. weights: folder with trained weights (None: the shipped ones).
     threads: torch threads during each detect/prepare/track call (set on entry, restored on exit;
     1: with other jobs on the two cores, 2 OpenMP threads made a track step 8-12x slower, see

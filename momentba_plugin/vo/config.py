@@ -137,7 +137,7 @@ class MappingConfig:
     #: result is applied at a fixed point of that frame (after the tracker, before pose-only), so
     #: the output does not depend on the worker's timing; the keyframe frame's pose is written one
     #: frame later (odometry.py). TartanAir P000 ncc 15-16 -> 22.5-23.9 fps on a quiet machine, accuracy within the
-    #: run-to-run spread (README "VO speed"). False: the BA runs inside the keyframe step
+    #: run-to-run spread (docs/vo.md "Speed"). False: the BA runs inside the keyframe step
     pipelined_ba: bool = False
     #: where a pipelined BA runs: "process" (a child process, no GIL shared with the tracker) or
     #: "thread" (vo/mapping_worker.py)
