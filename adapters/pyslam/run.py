@@ -214,7 +214,8 @@ def run_pyslam(args, seq, n_frames: int, config_path: Path, pyslam_root: Path) -
                 raise DatasetError(f"--dataset {args.dataset}: pyslam's reader returned no image for frame {img_id}")
             slam.track(img, None, None, img_id, dataset.getTimestamp())
             states.append(slam.tracking.state.name)
-        poses, _, ids = slam.get_final_trajectory()
+        # pyslam's get_final_trajectory() fails (IndexError) when it never initialised: no pose then
+        poses, _, ids = slam.get_final_trajectory() if slam.map.num_keyframes() > 0 else ([], [], [])
     finally:
         slam.quit()
     seconds = time.perf_counter() - t0
