@@ -230,7 +230,8 @@ def run_pyslam(args, seq, n_frames: int, config_path: Path, pyslam_root: Path) -
     from momentba_plugin.io.trajectory import write_tum
 
     stamps = np.asarray(seq.timestamps, dtype=np.float64)[ids]
-    write_tum(out / "trajectory.txt", stamps, T_wc)
+    if len(ids):
+        write_tum(out / "trajectory.txt", stamps, T_wc)
     if seq.groundtruth is not None:
         gt_ok = np.isfinite(seq.groundtruth[:n_frames]).all(axis=(1, 2))
         write_tum(out / "groundtruth.txt", np.asarray(seq.timestamps[:n_frames])[gt_ok], seq.groundtruth[:n_frames][gt_ok])
