@@ -89,11 +89,15 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2, help="momentba eval --workers (default 2)")
     ap.add_argument("--force", action="store_true", help="re-run finished run folders (momentba eval --force)")
     ap.add_argument("--no-run", action="store_true", help="only re-read the tables of earlier runs")
+    ap.add_argument("--runs-at", metavar="REV", help="with --no-run: the commit the earlier runs were made at")
     ap.add_argument("--docs", default="docs/results.md")
     ap.add_argument("--readme", default="README.md")
     args = ap.parse_args(argv)
 
-    at_commit = f"commit {commit()}" if not args.no_run else f"an earlier commit (tables re-read at {commit()})"
+    if not args.no_run:
+        at_commit = f"commit {commit()}"
+    else:
+        at_commit = f"{f'commit {args.runs_at}' if args.runs_at else 'an earlier commit'} (tables re-read at {commit()})"
     sections = []
     for title, config, out in EXPERIMENTS:
         cmd = eval_command(config, out, args.workers, args.force)

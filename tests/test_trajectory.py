@@ -193,6 +193,19 @@ def test_tum_errors_name_file_and_line(tmp_path, bad_line, message):
     assert message in str(err.value)
 
 
+def test_a_garbage_field_is_shown_shortened(tmp_path):
+    """A row overwritten with binary garbage (a file two writers shared) names the file, the line
+    and the first bad field cut to 40 characters, not kilobytes of it."""
+    lines = GOOD.splitlines()
+    lines[1] = "\x00" * 5000 + "2.0 1 0 0 0 0 0 1"
+    p = _write(tmp_path, "\n".join(lines) + "\n")
+    with pytest.raises(DatasetError) as err:
+        read_tum(p)
+    text = str(err.value)
+    assert f"{p}:2:" in text and "not a number" in text and "(5003 characters)" in text
+    assert len(text) < len(str(p)) + 400
+
+
 def test_small_quaternion_deviation_is_normalised(tmp_path):
     p = _write(tmp_path, "1.0 0 0 0 0 0 0.001 1.0003\n")
     _, T = read_tum(p)

@@ -78,9 +78,19 @@ def read_table(path, columns: Optional[int] = None, min_columns: int = 1, what: 
         try:
             values[k] = [float(f) for f in fields]
         except ValueError:
+            bad = next(f for f in fields if not _is_number(f))
+            shown = bad if len(bad) <= 40 else f"{bad[:40]}... ({len(bad)} characters)"
             raise DatasetError(f"{path}:{number}: {what} row has a field that is not a number: "
-                               f"{' '.join(fields)!r}") from None
+                               f"{shown!r}") from None
     return values, np.array([number for number, _ in rows], dtype=int)
+
+
+def _is_number(field: str) -> bool:
+    try:
+        float(field)
+    except ValueError:
+        return False
+    return True
 
 
 def read_file_list(path, what: str, base_dir, stamp_divisor: float = 1.0, layout: str = "timestamp filename"):
