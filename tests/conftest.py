@@ -1,10 +1,21 @@
 """Shared test helpers: where the shared real data lives."""
+import importlib.util
 import os
 from pathlib import Path
 
 import pytest
 
 DATA_ROOT = Path(os.environ.get("MOMENTBA_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data")).resolve()
+
+
+def load_script(relative_path: str):
+    """The module of a repository script that is not part of the package (``eval/fault_runs.py``),
+    loaded from its file under the repository root."""
+    path = Path(__file__).resolve().parents[1] / relative_path
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def data_path(*parts) -> Path:

@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import load_script
+
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md"] + sorted((ROOT / "docs").glob("*.md"))
 #: folders of the repository whose files the docs may name
@@ -266,9 +268,7 @@ def test_readme_is_short():
 # ------------------------------------------------------------------------ generated and executed parts
 def test_headline_table_is_the_generated_one():
     """The README's headline table is the first table of docs/results.md (eval/write_results.py)."""
-    spec = importlib.util.spec_from_file_location("write_results", ROOT / "eval" / "write_results.py")
-    wr = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(wr)
+    wr = load_script("eval/write_results.py")
     readme = doc_text(ROOT / "README.md")
     start, end = readme.index(wr.HEADLINE_BEGIN), readme.index(wr.HEADLINE_END)
     shared = doc_text(ROOT / "docs" / "results.md").split("\n## ")[1]
@@ -296,9 +296,7 @@ def test_readme_python_example_runs(capsys):
 
 def test_api_reference_builds(tmp_path):
     pytest.importorskip("pdoc", reason="the docs extra (pip install -e .[docs]; make installs it)")
-    spec = importlib.util.spec_from_file_location("build_api", ROOT / "docs" / "build_api.py")
-    build_api = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(build_api)
+    build_api = load_script("docs/build_api.py")
     index = build_api.build(tmp_path)
     assert index.is_file()
     ba_page = (tmp_path / "momentba_plugin" / "ba.html").read_text()

@@ -1,21 +1,15 @@
 """eval/hpatches_truth.py: the residual field finds a known error of a homography, and the correction
 field recovers a known polynomial field."""
-import importlib.util
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-_PATH = Path(__file__).resolve().parents[1] / "eval" / "hpatches_truth.py"
-
+from conftest import load_script
 
 @pytest.fixture(scope="module")
 def ht():
-    spec = importlib.util.spec_from_file_location("hpatches_truth", _PATH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("eval/hpatches_truth.py")
 
 
 def textured(shape, seed=0):

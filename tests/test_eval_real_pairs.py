@@ -1,24 +1,16 @@
 """eval/real_pair_calibration.py: held-out pairs come from the validation block only, the statistics
 are the closed forms on constructed tracks, and the script runs end to end on a couple of pairs."""
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import procedural_frames
+from conftest import load_script, procedural_frames
 from momentba_plugin.train.handheld import split_frames
-
-_PATH = Path(__file__).resolve().parents[1] / "eval" / "real_pair_calibration.py"
-
 
 @pytest.fixture(scope="module")
 def rp():
-    spec = importlib.util.spec_from_file_location("real_pair_calibration", _PATH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("eval/real_pair_calibration.py")
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py

@@ -1,14 +1,13 @@
 """Faults in a sequence (momentba_plugin/io/faults.py) and the fault runs' mechanics
 (eval/fault_runs.py): the injected faults on a geometric sequence, the gap metrics against
 closed-form trajectories, a corrupt PNG on disk, and one short fault run through the real tracker."""
-import importlib.util
 import json
 import logging
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import load_script
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.geometry.lie import se3_exp
 from momentba_plugin.io import load_sequence
@@ -19,15 +18,10 @@ from momentba_plugin.vo import config_from_dict
 from momentba_plugin.vo.runner import run_sequence
 from momentba_plugin.vo.simulation import GeometricWorld, geometric_sequence
 
-_PATH = Path(__file__).resolve().parents[1] / "eval" / "fault_runs.py"
-
 
 @pytest.fixture(scope="module")
 def fr():
-    spec = importlib.util.spec_from_file_location("fault_runs", _PATH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("eval/fault_runs.py")
 
 
 @pytest.fixture(scope="module")
