@@ -22,6 +22,13 @@ setup(
             extra_link_args=["-pthread"],
             libraries=["m"],
             optional=True,
-        )
+        ),
+        Extension(  # the tracker's correlation kernels, built and loaded the same way (frontend/fastcorr.py)
+            "momentba_plugin.frontend._fastcorr",
+            sources=["momentba_plugin/frontend/_fastcorr.c"],
+            extra_compile_args=COMPILE_ARGS,
+            libraries=["m"],
+            optional=True,
+        ),
     ]
 )

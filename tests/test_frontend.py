@@ -134,10 +134,11 @@ def test_tracker_runs_with_its_thread_count_and_restores_the_caller_s(monkeypatc
 
 
 # --- ncc tracker --------------------------------------------------------------------------------
+@pytest.mark.parametrize("options", [{}, {"inner_coarse_radius": 6}])  # also the smaller level-1 window
 @pytest.mark.parametrize("shift", [(3, -2), (-37, 41)])
-def test_ncc_tracks_known_shifts_small_and_coarse_to_fine(shift):
+def test_ncc_tracks_known_shifts_small_and_coarse_to_fine(shift, options):
     a, b = shifted_pair(shift)
-    tracker = SimilarityTracker("ncc", num_features=300)
+    tracker = SimilarityTracker("ncc", num_features=300, **options)
     kps = tracker.detect(a)
     kps = kps[inside(kps, shift)]
     res = tracker.track(a, b, kps)
@@ -225,6 +226,8 @@ def test_bad_arguments_raise_config_errors():
         SimilarityTracker("ncc", covariance="diagonal")
     with pytest.raises(ConfigError, match="search_radius"):
         SimilarityTracker("ncc", search_radius=0)
+    with pytest.raises(ConfigError, match="inner_coarse_radius"):
+        SimilarityTracker("ncc", inner_coarse_radius=0)
     tracker = SimilarityTracker("ncc")
     a, b = shifted_pair((0, 0))
     with pytest.raises(ConfigError, match="ref_kps"):

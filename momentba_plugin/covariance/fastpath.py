@@ -72,14 +72,28 @@ class KernelParams(NamedTuple):
     tiny: float  #: finfo(float32).tiny, as `spectral.spectral_map` uses it
 
 
-def library_path() -> Path | None:
-    """The built kernel next to this module (any of the interpreter's extension suffixes), or None."""
-    here = Path(__file__).resolve().parent
+def library_path(folder: Path | None = None, name: str = _LIB_NAME) -> Path | None:
+    """The built library `name` in `folder` (default: this kernel, next to this module), with any of
+    the interpreter's extension suffixes, or None."""
+    here = Path(__file__).resolve().parent if folder is None else Path(folder)
     for suffix in importlib.machinery.EXTENSION_SUFFIXES:
-        path = here / f"{_LIB_NAME}{suffix}"
+        path = here / f"{name}{suffix}"
         if path.is_file():
             return path
     return None
+
+
+def open_library(path: Path | None, what: str, fallback: str):
+    """ctypes.CDLL(path), or None (logged: `what` not built / not loadable, `fallback` runs) when path
+    is None or the library does not load."""
+    if path is None:
+        log.debug("%s not built; using %s", what, fallback)
+        return None
+    try:
+        return ctypes.CDLL(str(path))
+    except OSError as exc:
+        log.warning("%s %s could not be loaded (%s); using %s", what, path, exc, fallback)
+        return None
 
 
 def _library():
@@ -93,13 +107,8 @@ def _library():
 
 def _load():
     path = library_path()
-    if path is None:
-        log.debug("covariance fast path not built (no %s* next to %s); using torch", _LIB_NAME, __file__)
-        return None
-    try:
-        lib = ctypes.CDLL(str(path))
-    except OSError as exc:
-        log.warning("covariance fast path %s could not be loaded (%s); using torch", path, exc)
+    lib = open_library(path, "covariance fast path", "torch")
+    if lib is None:
         return None
     if not hasattr(lib, "mb_abi") or lib.mb_abi() != _ABI or lib.mb_param_count() != len(KernelParams._fields):
         log.warning("covariance fast path %s was built from another version of _fastpeaks.c; rebuild it with "
@@ -158,6 +167,14 @@ def _requested_code() -> int | None:
             why = f"this CPU does not run it (it runs: {', '.join(supported_instances())})"
         raise ConfigError(f"{ENV_ISA}={value!r}: {why}")
     return ISA_CODES[name]
+
+
+def requested_isa() -> str | None:
+    """The instance name ENV_ISA asks for, checked as `instance` checks it (ConfigError for a bad
+    value); None when it is unset or empty or MOMENTBA_NO_FASTPATH=1. The tracker's correlation kernel
+    (frontend.fastcorr) follows the same variables."""
+    code = _requested_code()
+    return None if code is None else next(name for name, c in ISA_CODES.items() if c == code)
 
 
 def _active_code() -> int | None:

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from momentba_plugin.covariance.peak import argmax_2d
+from momentba_plugin.frontend import fastcorr
 
 _KERNEL = np.ones((3, 3), np.uint8)
 
@@ -57,14 +58,24 @@ def second_peak(response: torch.Tensor, valid: torch.Tensor | None = None, exclu
     return torch.from_numpy(others.max(1)).to(response.dtype)
 
 
-def ambiguous(response: torch.Tensor, valid: torch.Tensor | None, margin: float, exclude: float = 2.5) -> np.ndarray:
+def ambiguous(response: torch.Tensor, valid: torch.Tensor | None, margin: float, exclude: float = 2.5,
+              rows: np.ndarray | None = None) -> np.ndarray:
     """(N,) bool: `peak - second_peak(response, valid, exclude) < margin`, where peak is each map's
     maximum over its valid cells; margin in response units (the tracker's tau * ln ratio). Maps with
-    a NaN in a valid cell are not for this test (the covariance step flags them NAN).
+    a NaN in a valid cell are not for this test (the covariance step flags them NAN). rows: test only
+    the maps response[rows] (M,) (returns (M,)).
 
     Only cells above peak - margin can make a map ambiguous, so those are found in one comparison
-    and tested for being a 3x3 local maximum outside the `exclude` disc around the argmax.
+    and tested for being a 3x3 local maximum outside the `exclude` disc around the argmax. Where the
+    compiled kernel runs (frontend.fastcorr; CPU float32 maps with a mask), it does the same per map
+    without copying the chosen ones.
     """
+    if (valid is not None and fastcorr.available() and response.dtype == torch.float32
+            and response.device.type == "cpu" and not response.requires_grad):
+        chosen = np.arange(response.shape[0]) if rows is None else np.asarray(rows)
+        return fastcorr.ambiguous(response.numpy(), valid.numpy(), chosen, margin, exclude)
+    if rows is not None:
+        response, valid = response[rows], (None if valid is None else valid[rows])
     n, h, w = response.shape
     if n == 0:
         return np.zeros(0, bool)

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from momentba_plugin.frontend import fastcorr
 from momentba_plugin.frontend.windows import PaddedMap
 
 
@@ -96,6 +97,8 @@ def correlate_windows(desc_map: PaddedMap, ref_desc: np.ndarray, centres, radius
     centres = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
     n, d = ref_desc.shape
     origin = np.rint(centres).astype(np.int64)
+    if fastcorr.available(radius):  # the same maps from the compiled kernel (frontend/_fastcorr.c)
+        return fastcorr.descriptor_maps(desc_map.array, ref_desc, origin, radius, stride, image_shape)
     cells = int(np.ceil(2 * radius / stride)) + 2
     start = np.floor_divide(origin - radius, stride)  # (N, 2) first map cell (x, y), as in _axis_weights
     blocks = desc_map.windows(start, cells)  # (N, c, c, D)

@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 
 from momentba_plugin.errors import ConfigError
+from momentba_plugin.frontend import fastcorr
 from momentba_plugin.frontend.image import check_points, to_grey_float32
 from momentba_plugin.frontend.windows import PaddedMap
 
@@ -119,6 +120,9 @@ def ncc_maps(ref: NccImage, cur: NccImage, ref_points, centres, search_radius: i
     S = 2 * R + 1
     if n == 0:
         return torch.zeros(0, S, S), torch.zeros(0, S, S, dtype=torch.bool)
+    if fastcorr.available(R, p):  # the same maps from the compiled kernel (frontend/_fastcorr.c)
+        resp, valid = fastcorr.ncc_maps(ref.grey, cur.grey, cur.inv_norm.array, pts, response_origin(ctr, R), p, R)
+        return torch.from_numpy(resp), torch.from_numpy(valid)
 
     # Templates: zero-mean, unit norm; all zero when textureless or when the reference patch leaves
     # the reference image, which makes the whole map 0.

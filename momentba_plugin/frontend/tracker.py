@@ -11,7 +11,8 @@ match mu, the score (peak value) and the covariance (`momentba_plugin.covariance
 image border masked). A track is valid when its reference patch is not blank, its peak >=
 min_score, its map is informative, its peak is not on the map edge, and the reverse search
 (current -> reference, a (2*fb_radius+1)^2 window where the coarse-to-fine displacement points
-back to) comes back within fb_threshold px.
+back to) comes back within fb_threshold px. The reverse search runs only for tracks that pass the
+other gates (TrackResult.fb_error is inf for the rest).
 
 Per-image work (pyramid, network) is cached: `prepare(image)` returns a handle that `track` and
 `detect` accept in place of the array; plain arrays are also remembered in a small LRU keyed by
@@ -33,6 +34,7 @@ import torch
 
 from momentba_plugin.covariance import CovFlag, locate_peaks, make_covariance, subpixel_peak
 from momentba_plugin.errors import ConfigError
+from momentba_plugin.frontend import fastcorr
 from momentba_plugin.frontend.ambiguity import ambiguous
 from momentba_plugin.frontend.detector import DetectorOptions, select_keypoints, shi_tomasi_score
 from momentba_plugin.frontend.image import check_points, to_grey_float32
@@ -78,10 +80,14 @@ class TrackerOptions:
     about the patch than about the match error, and the VO weighted by the raw, over-confident
     covariances did worse than constant weights (eval/covariance_ablation.py; docs/experiments.md, "The
     eigenvalue floor").
-    patch_radius: NCC patch half-size. weights: folder with trained weights (None: the shipped ones).
+    patch_radius: NCC patch half-size. weights: folder with trained weights, or the name of shipped ones
+    (`learned.PACKAGED_WEIGHTS`, e.g. "separable"; None: the shipped default).
     threads: torch threads during each detect/prepare/track call (set on entry, restored on exit;
     1: with other jobs on the two cores, 2 OpenMP threads made a track step 8-12x slower, see
-    benchmarks/bench_frontend.py). cache_size: prepared images kept. nms_radius, border, rel_threshold,
+    benchmarks/bench_frontend.py). kernel_threads: threads of the compiled correlation kernel in each
+    track call (`fastcorr.kernel_threads`: bands of maps at once, outputs bit-identical to one
+    thread's; a thread that waits for a busy core delays the step; docs/frontend-and-training.md
+    "Speed"). cache_size: prepared images kept. nms_radius, border, rel_threshold,
     min_texture: detector NMS radius (image px), border margin (px), minimum score as a
     fraction of the image's best, and the Shi-Tomasi level below which no keypoint is placed (a
     blank image gives none). fill_texture: in grid cells where that leaves no keypoint, Shi-Tomasi
@@ -94,6 +100,12 @@ class TrackerOptions:
 
     search_radius: int = 20
     coarse_radius: int = 12
+    #: half-size on the coarse levels below the coarsest, in that level's px (None: coarse_radius):
+    #: they only correct the coarser level's centre, so a smaller window does less work. 6 cuts the
+    #: level-1 maps from 25x25 to 13x13 cells; on synthetic pairs (room, hospital, office, frame gaps
+    #: 1 and 4) the fractions within 1 / 3 px stay within 0.01, but there are 2-3% fewer valid tracks
+    #: at gap 4 (docs/frontend-and-training.md, "Speed"), so it is not the default.
+    inner_coarse_radius: int | None = None
     levels: int = 3
     coarse_margin: float = 0.1
     fb_radius: int | None = 8
@@ -106,6 +118,7 @@ class TrackerOptions:
     patch_radius: int = 4
     weights: str | None = None
     threads: int = 1
+    kernel_threads: int = 1
     cache_size: int = 4
     nms_radius: int = 2
     border: int = 8
@@ -125,9 +138,10 @@ class TrackerOptions:
     refine_radius: int | None = None
 
     def __post_init__(self):
-        for name in ("search_radius", "coarse_radius", "levels", "fb_radius", "patch_radius", "threads", "cache_size"):
+        for name in ("search_radius", "coarse_radius", "inner_coarse_radius", "levels", "fb_radius", "patch_radius",
+                     "threads", "kernel_threads", "cache_size"):
             value = getattr(self, name)
-            if name == "fb_radius" and value is None:
+            if name in ("fb_radius", "inner_coarse_radius") and value is None:
                 continue
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ConfigError(f"SimilarityTracker option {name}: expected an integer >= 1, got {value!r}")
@@ -232,7 +246,7 @@ class SimilarityTracker:
         A wrong dtype or shape is a ConfigError. A row whose keypoint or search centre is NaN, inf or
         beyond +-MAX_COORDINATE px is not tracked and comes back with valid False, kps NaN, flags
         CovFlag.INPUT (the other rows are unaffected)."""
-        with _torch_threads(self.options.threads):
+        with _torch_threads(self.options.threads), fastcorr.kernel_threads(self.options.kernel_threads):
             return self._track(ref_image, cur_image, ref_kps, predicted)
 
     def _track(self, ref_image, cur_image, ref_kps, predicted):
@@ -260,7 +274,9 @@ class SimilarityTracker:
             centres = np.where(bad_input[:, None], 0.0, centres)
         levels = min(self.backend.num_levels(ref.features), self.backend.num_levels(cur.features))
         for level in range(levels - 1, 0, -1):
-            centres = self._refine_centres(ref, cur, level, kps, centres)
+            inner = level < levels - 1 and opt.inner_coarse_radius is not None
+            R = opt.inner_coarse_radius if inner else opt.coarse_radius
+            centres = self._refine_centres(ref, cur, level, kps, centres, R)
         lap("coarse")
         resp, valid = self.backend.responses(ref.features, cur.features, 0, kps, centres, opt.search_radius)
         lap("correlation")
@@ -278,20 +294,26 @@ class SimilarityTracker:
         matched = origin + cov.mu.double().numpy() - opt.search_radius
         score = cov.peak.numpy().astype(np.float32)
         flags = cov.flags.numpy().astype(np.int32)
-        fb_error = self._forward_backward(ref, cur, kps, matched, centres)
-        lap("fb")
         H, W = cur.grey.shape
         ok = ((flags & int(CovFlag.UNINFORMATIVE | CovFlag.BORDER_PEAK)) == 0) & (score >= self.min_score)
         ok &= (matched[:, 0] >= 0) & (matched[:, 0] <= W - 1) & (matched[:, 1] >= 0) & (matched[:, 1] <= H - 1)
+        ok &= _patch_std(ref.grey, kps, opt.patch_radius) > _MIN_PATCH_STD
+        lap("finish")
+        fb_error = np.full(len(kps), np.inf)  # the reverse check only where the other gates pass
+        checked = np.flatnonzero(ok)
+        if len(checked):
+            fb_error[checked] = self._forward_backward(ref, cur, kps[checked], matched[checked], centres[checked])
+        lap("fb")
         if opt.fb_threshold > 0:
             ok &= fb_error <= opt.fb_threshold
-        ok &= _patch_std(ref.grey, kps, opt.patch_radius) > _MIN_PATCH_STD
         ratio = DEFAULT_PEAK_RATIO[self.kind] if opt.min_peak_ratio is None else opt.min_peak_ratio
-        if ratio > 1:  # only on the tracks still valid: the maps are copied
+        if ratio > 1:  # only on the tracks still valid
             sel = np.flatnonzero(ok)
-            ok[sel] = ~ambiguous(resp[sel], valid[sel], self.tau * math.log(ratio))
+            ok[sel] = ~ambiguous(resp, valid, self.tau * math.log(ratio), rows=sel)
         score = np.nan_to_num(score, nan=-1.0, posinf=-1.0, neginf=-1.0)
-        response = resp.masked_fill_(~valid, 0.0).numpy()  # resp is this call's own tensor
+        response, inside = resp.numpy(), valid.numpy()  # resp is this call's own tensor
+        cut = np.flatnonzero(~inside.all(axis=(1, 2)))  # maps with cells outside valid (few): those set to 0
+        response[cut] = np.where(inside[cut], response[cut], 0.0)
         result = TrackResult(matched, ok, cov.Sigma.double().numpy(), response, score, origin, flags, fb_error)
         if bad_input.any():
             _mark_bad_input(result, bad_input, self.options.eig_max)
@@ -316,14 +338,13 @@ class SimilarityTracker:
             prep.ncc = NccImage(prep.grey, self.options.patch_radius)
         return prep.ncc
 
-    def _refine_centres(self, ref, cur, level, kps, centres):
-        """One coarse level: search around centres/2^l; return the new full-resolution centres (the old
-        ones where the peak does not beat the centre's response by coarse_margin).
+    def _refine_centres(self, ref, cur, level, kps, centres, R):
+        """One coarse level: search +-R cells around centres/2^l; return the new full-resolution centres
+        (the old ones where the peak does not beat the centre's response by coarse_margin).
 
         Only the displacement matters here, so a keypoint too close to the border for a patch at this
         level is represented by the nearest point that is far enough inside (same displacement)."""
         s = 2.0 ** level
-        R = self.options.coarse_radius
         q = kps / s
         h, w = ref.grey.shape[0] / s, ref.grey.shape[1] / s
         m = self.options.patch_radius + 1
