@@ -228,6 +228,28 @@ def test_worker_solves_like_the_direct_call_and_reports_errors(kind):
         worker.close()  # idempotent
 
 
+def test_the_local_ba_runs_on_one_blas_thread_and_restores_the_setting(monkeypatch):
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    import momentba_plugin.ba.lm as ba_lm
+
+    seen = []
+    solve = ba_lm.solve_ba
+
+    def recording_solve(**job):
+        seen.append({lib["filepath"]: lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"})
+        return solve(**job)
+
+    monkeypatch.setattr(ba_lm, "solve_ba", recording_solve)
+    with threadpool_limits(limits=2, user_api="blas"):  # as on a 2-core machine, whatever this one has
+        before = {lib["filepath"]: lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"}
+        mapping_worker.run_solver(_tiny_job())
+        after = {lib["filepath"]: lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"}
+    assert before and set(seen[0]) == set(before)        # numpy's and scipy's BLAS both found
+    assert set(seen[0].values()) == {1}
+    assert after == before
+
+
 def test_a_dead_worker_process_is_a_solver_error_not_a_hang():
     worker = mapping_worker.ProcessWorker(timeout_s=30)
     worker.submit(_tiny_job())

@@ -41,6 +41,12 @@ mapping:
   keyframe_tracked_ratio: 0.9
   keyframe_min_tracks: 150
   keyframe_baseline_ratio: 0.08
+  keyframe_reference: last          # or covisible (ORB-SLAM's reference keyframe)
+  keyframe_reference_observations: 3
+  keyframe_weak_ratio: 0.0
+  keyframe_busy_frames: 0
+  keyframe_cull_redundancy: 0.0     # 0: no keyframe culling (ORB-SLAM 0.9)
+  keyframe_cull_observers: 3
   new_point_min_parallax_deg: 1.0
   new_point_min_variance_px2: 1.0
   cull_found_ratio: 0.25

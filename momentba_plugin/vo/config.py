@@ -121,12 +121,39 @@ class MappingConfig:
     ba_iterations: int = 15
     huber: float = 5.991
     min_fixed_keyframes: int = 2
+    #: the keyframe decision (local_mapping.need_keyframe, docs/vo.md "Keyframes"): no keyframe
+    #: before this many frames since the last one (frames) ...
     keyframe_min_frames: int = 1
+    #: ... and one at the latest after this many (frames; urgent: inserted even while busy)
     keyframe_max_frames: int = 10
+    #: a keyframe when the live tracks with a map point fall below this fraction of the reference
+    #: keyframe's count (ORB-SLAM's thRefRatio, 0.9 monocular)
     keyframe_tracked_ratio: float = 0.9
+    #: fewer live tracks than this (tracks): urgent
     keyframe_min_tracks: int = 150
     #: camera displacement since the last keyframe over the median scene depth
     keyframe_baseline_ratio: float = 0.08
+    #: the count the ratio compares with: "last" (the live tracks with a map point right after the
+    #: last keyframe) or "covisible" (ORB-SLAM: the map points, observed by at least
+    #: keyframe_reference_observations keyframes, of the keyframe that observes the most of the
+    #: live tracks' points; ties go to the newest)
+    keyframe_reference: str = "last"
+    #: observing keyframes a "covisible" reference's point needs to count (ORB-SLAM 3; at most the
+    #: number of keyframes in the map)
+    keyframe_reference_observations: int = 3
+    #: tracking is weak, so a keyframe is urgent, when the live tracks with a map point fall below
+    #: this fraction of the reference's count (ORB-SLAM 0.25); 0: never
+    keyframe_weak_ratio: float = 0.0
+    #: local mapping counts as busy for this many frames after each keyframe (frames; a fixed count,
+    #: so the output does not depend on timing): only urgent keyframes (max frames, too few tracks,
+    #: weak tracking) are inserted then; 0: never busy
+    keyframe_busy_frames: int = 0
+    #: ORB-SLAM's KeyFrameCulling after each local BA: a keyframe (not the newest, not the oldest in
+    #: the map) whose map points are at least this fraction seen by keyframe_cull_observers other
+    #: keyframes leaves the map (its pose is written as it is); 0: off (ORB-SLAM 0.9)
+    keyframe_cull_redundancy: float = 0.0
+    #: other keyframes (still in the map) that must see a point for it to count as redundant
+    keyframe_cull_observers: int = 3
     new_point_min_parallax_deg: float = 1.0
     #: px² added (times I) to the covariances in the new-point reprojection checks (0: none)
     new_point_min_variance_px2: float = 1.0
@@ -224,10 +251,29 @@ def validate(cfg: VOConfig, source: str) -> None:
     if cfg.tracking.match_against not in ("keyframe", "previous"):
         raise ConfigError(f"{source}: tracking.match_against must be 'keyframe' or 'previous', "
                           f"got {cfg.tracking.match_against!r}")
+    if m.keyframe_reference not in ("last", "covisible"):
+        raise ConfigError(f"{source}: mapping.keyframe_reference must be 'last' or 'covisible', "
+                          f"got {m.keyframe_reference!r}")
+    fractions = {"mapping.keyframe_tracked_ratio": m.keyframe_tracked_ratio,
+                 "mapping.keyframe_weak_ratio": m.keyframe_weak_ratio,
+                 "mapping.keyframe_cull_redundancy": m.keyframe_cull_redundancy}
+    for name, value in fractions.items():
+        if not 0 <= value <= 1:
+            raise ConfigError(f"{source}: {name} must be in [0, 1], got {value}")
+    counts = {"mapping.keyframe_min_frames": m.keyframe_min_frames, "mapping.keyframe_min_tracks": m.keyframe_min_tracks,
+              "mapping.keyframe_busy_frames": m.keyframe_busy_frames}
+    for name, value in counts.items():
+        if value < 0:
+            raise ConfigError(f"{source}: {name} must be >= 0, got {value}")
+    if m.keyframe_max_frames < max(m.keyframe_min_frames, 1):
+        raise ConfigError(f"{source}: mapping.keyframe_max_frames ({m.keyframe_max_frames}) must be >= 1 and >= "
+                          f"mapping.keyframe_min_frames ({m.keyframe_min_frames})")
     if m.ba_worker not in ("process", "thread"):
         raise ConfigError(f"{source}: mapping.ba_worker must be 'process' or 'thread', got {m.ba_worker!r}")
     positive = {"frontend.num_features": fe.num_features, "mapping.window": m.window,
-                "mapping.max_keyframes": m.max_keyframes, "tracking.min_inliers": cfg.tracking.min_inliers,
+                "mapping.max_keyframes": m.max_keyframes,
+                "mapping.keyframe_reference_observations": m.keyframe_reference_observations,
+                "mapping.keyframe_cull_observers": m.keyframe_cull_observers, "tracking.min_inliers": cfg.tracking.min_inliers,
                 "initializer.ransac_iterations": cfg.initializer.ransac_iterations,
                 "output.json_every": cfg.output.json_every,
                 "relocalisation.keyframes": cfg.relocalisation.keyframes,

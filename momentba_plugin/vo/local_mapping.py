@@ -1,5 +1,6 @@
-"""Local mapping at each new keyframe: the keyframe decision, new map points from candidate tracks,
-local bundle adjustment over a covisibility window, and outlier removal.
+"""Local mapping at each new keyframe: the keyframe decision (with its reference count), new map
+points from candidate tracks, local bundle adjustment over a covisibility window, outlier removal,
+and the culling of redundant keyframes (ORB-SLAM's KeyFrameCulling; off by default).
 
 A candidate track (no map point yet) is triangulated between its oldest observation in the map
 and the new keyframe once the ray angle reaches the threshold; until then it keeps being tracked.
@@ -26,16 +27,62 @@ from momentba_plugin.vo.poses import orthonormalised
 
 
 def need_keyframe(cfg: MappingConfig, frames_since: int, n_mapped: int, n_mapped_ref: int, n_tracks: int,
-                  baseline_ratio: float) -> bool:
-    """ORB-SLAM-like decision: enough frames passed and (too many frames, tracked map points fell
-    below ratio x those at the last keyframe, too few live tracks, or the camera moved far enough
-    relative to the scene depth)."""
+                  baseline_ratio: float, mapping_busy: bool = False) -> bool:
+    """ORB-SLAM-like decision (docs/vo.md "Keyframes"). `n_mapped`: live tracks with a map point;
+    `n_mapped_ref`: the reference's count (`reference_count`); `baseline_ratio`: camera displacement
+    since the last keyframe over the median depth. None before ``keyframe_min_frames``; an urgent one
+    (max frames reached, fewer than ``keyframe_min_tracks`` live tracks, or tracked points below
+    ``keyframe_weak_ratio`` x the reference's) always; otherwise, unless `mapping_busy`, one when
+    the tracked points fell below ``keyframe_tracked_ratio`` x the reference's or the baseline ratio
+    reached ``keyframe_baseline_ratio``."""
     if frames_since < cfg.keyframe_min_frames:
         return False
-    return (frames_since >= cfg.keyframe_max_frames
-            or n_mapped < cfg.keyframe_tracked_ratio * n_mapped_ref
-            or n_tracks < cfg.keyframe_min_tracks
-            or baseline_ratio >= cfg.keyframe_baseline_ratio)
+    urgent = (frames_since >= cfg.keyframe_max_frames or n_tracks < cfg.keyframe_min_tracks
+              or n_mapped < cfg.keyframe_weak_ratio * n_mapped_ref)
+    if urgent:
+        return True
+    if mapping_busy:
+        return False
+    return n_mapped < cfg.keyframe_tracked_ratio * n_mapped_ref or baseline_ratio >= cfg.keyframe_baseline_ratio
+
+
+def reference_count(m: Map, live_point_ids: np.ndarray, min_observations: int) -> tuple:
+    """(reference keyframe id, its count) for ``keyframe_reference: covisible``: the keyframe that
+    observes the most of `live_point_ids` (the live tracks' map points; ties: the newest), and the
+    number of its map points observed by at least min(`min_observations`, keyframes in the map)
+    keyframes. (-1, 0) for an empty map."""
+    kfs = m.keyframe_list()
+    if not kfs:
+        return -1, 0
+    pos, pid = m.point_id_table(kfs)
+    seen = np.bincount(pos[(pid >= 0) & np.isin(pid, live_point_ids)], minlength=len(kfs))
+    best = len(kfs) - 1 - int(np.argmax(seen[::-1]))
+    ref = kfs[best]
+    mine = ref.point_id[ref.point_id >= 0]
+    idx, ok = m.points.index(mine)
+    n_obs = m.observation_counts()
+    return ref.id, int((n_obs[idx[ok]] >= min(min_observations, len(kfs))).sum())
+
+
+def cull_redundant_keyframes(m: Map, fraction: float, observers: int) -> list:
+    """ORB-SLAM's KeyFrameCulling: remove (and return, oldest first) each keyframe other than the
+    newest and the oldest of the map whose map points are at least `fraction` observed by
+    `observers` or more other keyframes still in the map. Keyframes are checked oldest first, each
+    against the map as the removals before it left it (two keyframes redundant only with each other:
+    one stays). Their observations go with them; the points stay (point culling follows)."""
+    kfs = m.keyframe_list()
+    if fraction <= 0 or len(kfs) < 3:
+        return []
+    n_obs = m.observation_counts()
+    removed = []
+    for kf in kfs[1:-1]:
+        idx, ok = m.points.index(kf.point_id[kf.point_id >= 0])
+        idx = idx[ok]
+        if len(idx) == 0 or (n_obs[idx] - 1 >= observers).mean() < fraction:
+            continue
+        np.subtract.at(n_obs, idx, 1)
+        removed.append(m.keyframes.pop(kf.id))
+    return removed
 
 
 @dataclass

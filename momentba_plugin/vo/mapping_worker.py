@@ -19,6 +19,7 @@ never a hang.
 """
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import pickle
@@ -50,11 +51,29 @@ PIPE_BYTES = 1 << 20
 
 
 def run_solver(job: dict) -> dict:
-    """`solve_ba(**job)`; returns the fields of OUTPUT_FIELDS as a dict (arrays float64 / bool)."""
+    """`solve_ba(**job)` with one BLAS thread; returns the fields of OUTPUT_FIELDS as a dict (arrays
+    float64 / bool).
+
+    One thread, as in the process worker: a local BA's dense products (the reduced camera system,
+    6 x keyframes rows) are too small for OpenBLAS's threads to pay, and its waiting threads cost
+    several times the solve where the cores are busy (TartanAir P000, ncc, 30 frames on a 2-core
+    machine under load: local BA 266 ms per frame with two OpenBLAS threads, 42 ms with one;
+    docs/vo.md "Speed"). The limit holds for the call only (threadpoolctl)."""
     from momentba_plugin.ba.lm import solve_ba
 
-    res = solve_ba(**job)
+    with _blas_controller().limit(limits=1, user_api="blas"):
+        res = solve_ba(**job)
     return {name: getattr(res, name) for name in OUTPUT_FIELDS}
+
+
+@functools.lru_cache(maxsize=1)
+def _blas_controller():
+    """threadpoolctl's view of the BLAS libraries loaded by numpy and scipy (found once: looking
+    them up takes about 1 ms, a limit through this controller 0.02 ms)."""
+    import scipy.linalg  # noqa: F401  (scipy's own OpenBLAS, loaded before the controller looks)
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
 
 
 # ---------------------------------------------------------------------------------------- thread

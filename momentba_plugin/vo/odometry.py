@@ -570,15 +570,28 @@ class VisualOdometry:
         self.tracks.update(tf.uv_d[keep], tf.uv[keep], tf.cov[keep], tf.info[keep])
         self._set_last(cur.index, T)
         self._since_kf += 1
-        n_mapped = int(self.tracks.mapped.sum())
-        baseline = np.linalg.norm(tri.camera_centre(T) - newest.centre) / max(self._median_depth(T), 1e-9)
-        if lm.need_keyframe(self.config.mapping, self._since_kf, n_mapped, self._mapped_at_kf, len(self.tracks),
-                            baseline):
+        if self._need_keyframe(T, newest):
             t0 = time.perf_counter()
             self._keyframe(cur)
             self.timings["mapping"] += time.perf_counter() - t0
             self._mapped_at_kf = int(self.tracks.mapped.sum())
         self._emit_unless_pending(cur)
+
+    def _need_keyframe(self, T_cw: np.ndarray, newest) -> bool:
+        """The keyframe decision at the current frame (pose `T_cw`) after the `newest` keyframe
+        (lm.need_keyframe; the reference count as ``mapping.keyframe_reference`` says; local mapping
+        busy for ``mapping.keyframe_busy_frames`` frames after a keyframe)."""
+        cfg_m, tr = self.config.mapping, self.tracks
+        if self._since_kf < cfg_m.keyframe_min_frames:
+            return False
+        n_mapped = int(tr.mapped.sum())
+        if cfg_m.keyframe_reference == "covisible":
+            _, n_ref = lm.reference_count(self.map, tr.point_id[tr.mapped], cfg_m.keyframe_reference_observations)
+        else:
+            n_ref = self._mapped_at_kf
+        baseline = np.linalg.norm(tri.camera_centre(T_cw) - newest.centre) / max(self._median_depth(T_cw), 1e-9)
+        return lm.need_keyframe(cfg_m, self._since_kf, n_mapped, n_ref, len(tr), baseline,
+                                mapping_busy=self._since_kf <= cfg_m.keyframe_busy_frames)
 
     def _emit_unless_pending(self, cur: _Frame) -> None:
         """Write `cur`'s row with the last tracked pose, unless its keyframe BA is pending (then the
@@ -617,13 +630,18 @@ class VisualOdometry:
         self._relocaliser.remember(kf.id, cur.image, cur.grey, tr.track_id, tr.uv_d)
 
     def _after_local_ba(self, kf, ba: Optional[lm.LocalBAResult]) -> int:
-        """What follows keyframe `kf`'s local BA (or its absence, ba None): statistics, point
-        culling, old keyframes leaving the map. Returns the number of live tracks whose point was
+        """What follows keyframe `kf`'s local BA (or its absence, ba None): statistics, culling of
+        redundant keyframes (``mapping.keyframe_cull_redundancy``) and of points, old keyframes
+        leaving the map. Returns the number of live tracks whose point was
         culled."""
         cfg_m, tr, m = self.config.mapping, self.tracks, self.map
         if ba is not None:
             self.counters["ba_outliers"] += ba.n_outliers
             self.timings["local_ba"] += ba.time_s
+        culled = lm.cull_redundant_keyframes(m, cfg_m.keyframe_cull_redundancy, cfg_m.keyframe_cull_observers)
+        if culled:
+            self.counters["keyframes_culled"] += len(culled)
+            self._retire(culled)
         removed = m.cull_points(kf.id, cfg_m.cull_found_ratio, tr.point_id[tr.point_id >= 0])
         unmapped = np.isin(tr.point_id, removed)
         tr.point_id[unmapped] = -1

@@ -3,7 +3,8 @@
 Writes into ``out``:
 - ``trajectory.txt``: TUM, ``T_wc``, the sequence's own timestamps, one line per frame with a pose,
   flushed line by line (a crash keeps every pose written);
-- ``keyframes.txt``: TUM, the final pose of each keyframe, written when it leaves the map;
+- ``keyframes.txt``: TUM, the final pose of each keyframe, written when it leaves the map (too old,
+  or culled as redundant: ``counters`` ``keyframes_culled``), so not always in time order;
 - ``run.json``: settings, versions, per-stage timings, frames tracked / lost (``lost_frame_indices``:
   processed frames without a pose), frames relocalised after a loss (``relocalised_frame_indices``;
   ``counters`` has ``losses``, ``relocalisations``, ``relocalisation_attempts``, ``new_maps``),
