@@ -1,9 +1,15 @@
-"""Memory of a long VO run: 5000 frames of the geometric oracle world (no images, so only the host's
-own state grows), measured every 500 frames: the map's arrays (bytes), Python heap (tracemalloc)
-and the process RSS. A bounded host shows flat map bytes and heap; only the trajectory (one 4x4
-pose per frame, 128 bytes) grows.
+"""Memory and per-frame time of a long VO run, in blocks of frames: the map's arrays (bytes), the
+process RSS, the host's time per frame in the block (median and 95th percentile of `process`, ms),
+and with --heap the Python heap (tracemalloc, which slows the run). A bounded host shows flat map
+bytes, RSS and time per frame; only the trajectory (one 4x4 pose per frame, 128 bytes) grows.
 
-    python eval/vo_memory.py [--frames 5000] [--every 500]
+    python eval/vo_memory.py [--frames 5000] [--every 500] [--heap]
+        the geometric oracle world (no images, so only the host's own state grows), heap on
+    python eval/vo_memory.py --sequence synthetic:room:5000:0 --frontend ncc [--features 300]
+        a rendered sequence with a real tracker; rendering and image loading are not timed
+
+Each frame's pose and keyframes are taken from the host as the runner does (`pop_poses`,
+`pop_keyframes`), so the host holds no output of its own.
 """
 from __future__ import annotations
 
@@ -12,8 +18,9 @@ import sys
 import time
 import tracemalloc
 
+import numpy as np
+
 from momentba_plugin.vo import VisualOdometry, config_from_dict
-from momentba_plugin.vo.simulation import GeometricWorld, OracleTracker, geometric_sequence
 
 
 def rss_mib() -> float:
@@ -24,27 +31,59 @@ def rss_mib() -> float:
     return float("nan")
 
 
+def build(args):
+    """(sequence, VisualOdometry) for the oracle world or a `load_sequence` spec or path."""
+    config = {"frontend": {"num_features": args.features}}
+    if args.sequence is None:
+        from momentba_plugin.vo.simulation import GeometricWorld, OracleTracker, geometric_sequence
+
+        world = GeometricWorld(args.frames, seed=0, n_points=20000)
+        seq = geometric_sequence(world)
+        return seq, VisualOdometry(seq.camera, config_from_dict(config), tracker=OracleTracker(world))
+    from momentba_plugin.io import load_sequence
+
+    seq = load_sequence(args.sequence)
+    config["frontend"]["kind"] = args.frontend
+    return seq, VisualOdometry(seq.camera, config_from_dict(config))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=5000)
-    ap.add_argument("--every", type=int, default=500)
+    ap.add_argument("--frames", type=int, default=5000, help="frames to run (at most the sequence's)")
+    ap.add_argument("--every", type=int, default=500, help="frames per block (one table row each)")
+    ap.add_argument("--sequence", default=None, help="a sequence spec or folder; default: the oracle world")
+    ap.add_argument("--frontend", default="ncc", choices=("ncc", "learned", "orb", "lk"),
+                    help="the tracker with --sequence")
+    ap.add_argument("--features", type=int, default=300)
+    ap.add_argument("--heap", action="store_true", help="trace the Python heap (default on for the oracle world)")
     args = ap.parse_args(argv)
-    world = GeometricWorld(args.frames, seed=0, n_points=20000)
-    seq = geometric_sequence(world)
-    vo = VisualOdometry(seq.camera, config_from_dict({"frontend": {"num_features": 300}}), tracker=OracleTracker(world))
-    tracemalloc.start()
-    t0 = time.perf_counter()
-    print("| frame | tracked | keyframes in map | map points | map MiB | heap MiB (tracemalloc) | RSS MiB | s |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
-    for i in range(args.frames):
-        vo.process(seq[i])
+    if args.frames < 1 or args.every < 1:
+        ap.error(f"--frames and --every must be >= 1, got {args.frames} and {args.every}")
+    seq, vo = build(args)
+    heap = args.heap or args.sequence is None
+    if heap:
+        tracemalloc.start()
+    print("| frames | tracked | keyframes in map | map points | map MiB | RSS MiB | ms/frame median | "
+          "ms/frame p95 |" + (" heap MiB (tracemalloc) |" if heap else ""))
+    print("| --- " * (8 + heap) + "|")
+    times = []
+    for i in range(min(args.frames, len(seq))):
+        frame = seq[i]
+        t0 = time.perf_counter()
+        vo.process(frame)
+        times.append(time.perf_counter() - t0)
         vo.pop_poses()
         vo.pop_keyframes()
-        if (i + 1) % args.every == 0:
-            heap, _ = tracemalloc.get_traced_memory()
-            print(f"| {i + 1} | {len(vo.frame_indices)} | {len(vo.map.keyframes)} | {len(vo.map.points)} | "
-                  f"{vo.map.nbytes() / 2**20:.2f} | {heap / 2**20:.1f} | {rss_mib():.0f} | "
-                  f"{time.perf_counter() - t0:.0f} |", flush=True)
+        if len(times) == args.every or i + 1 == min(args.frames, len(seq)):
+            ms = 1000.0 * np.array(times)
+            row = (f"| {i + 1} | {len(vo.frame_indices)} | {len(vo.map.keyframes)} | {len(vo.map.points)} | "
+                   f"{vo.map.nbytes() / 2**20:.2f} | {rss_mib():.0f} | {np.median(ms):.1f} | "
+                   f"{np.percentile(ms, 95):.1f} |")
+            if heap:
+                row += f" {tracemalloc.get_traced_memory()[0] / 2**20:.1f} |"
+            print(row, flush=True)
+            times = []
+    vo.finish()
     return 0
 
 
