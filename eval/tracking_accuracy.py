@@ -1,11 +1,14 @@
 """Tracking accuracy of the front-ends against exact ground truth; prints Markdown tables.
 
     .venv/bin/python eval/tracking_accuracy.py [--data ../shared/data] [--pairs 20] [--out FILE.md]
+                                               [--gap 1] [--inner-coarse-radius N] [--synthetic-only]
 
 Datasets: the TartanAir hospital clip (consecutive frames; truth from depth + poses through
 geometry.correspondence.true_correspondences, occlusions removed with the second depth map),
 HPatches v_graffiti (image 1 -> k with the homography H_1_k), and synthetic renders
-(consecutive frames of momentba_plugin.synth scenes, truth from their depth + poses).
+(frames k -> k + --gap of momentba_plugin.synth scenes, truth from their depth + poses;
+--synthetic-only skips the real data). --inner-coarse-radius N adds learned / ncc rows with that
+TrackerOptions.inner_coarse_radius beside the defaults.
 Trackers: learned, ncc (SimilarityTracker), OpenCV pyramidal LK, ORB matching; each with its own
 detector, 1000 features (a second TartanAir table gives all but ORB the same Shi-Tomasi keypoints).
 
@@ -172,15 +175,17 @@ def homography_truth(kps, H):
     return uv, (uv[:, 0] >= 0) & (uv[:, 0] <= 799) & (uv[:, 1] >= 0) & (uv[:, 1] <= 639)
 
 
-def synthetic_pairs(scenes, frames):
+def synthetic_pairs(scenes, frames, gap: int = 1):
+    """Pairs (frame i, frame i + gap) of each rendered scene."""
     from momentba_plugin.synth import render_sequence
     pairs = []
     for name in scenes:
         seq = render_sequence(name, frames, seed=123)
         views = [seq.render(i) for i in range(frames)]
-        for i in range(frames - 1):
-            pairs.append((views[i].image, views[i + 1].image,
-                          (views[i].depth, views[i + 1].depth, seq.T_wc[i], seq.T_wc[i + 1], seq.camera)))
+        for i in range(frames - gap):
+            j = i + gap
+            pairs.append((views[i].image, views[j].image,
+                          (views[i].depth, views[j].depth, seq.T_wc[i], seq.T_wc[j], seq.camera)))
     return pairs
 
 
@@ -192,6 +197,10 @@ def main(argv=None) -> int:
     p.add_argument("--trackers", default=",".join(TRACKERS))
     p.add_argument("--scenes", default="room,hospital", help="synthetic scenes ('' to skip)")
     p.add_argument("--frames", type=int, default=3, help="frames rendered per synthetic scene")
+    p.add_argument("--gap", type=int, default=1, help="frame gap of the synthetic pairs")
+    p.add_argument("--inner-coarse-radius", type=int, default=None,
+                   help="also learned / ncc rows with this TrackerOptions.inner_coarse_radius")
+    p.add_argument("--synthetic-only", action="store_true", help="skip the TartanAir and HPatches sections")
     p.add_argument("--weights", default=None, help="learned weights folder (default: the shipped ones)")
     p.add_argument("--out", default=None, help="also write the tables to this Markdown file")
     p.add_argument("--analyse", action="store_true", help="also bin the learned tracker's errors by their likely sources")
@@ -202,6 +211,10 @@ def main(argv=None) -> int:
     names = [t for t in args.trackers.split(",") if t]
     opts = {"learned": {"weights": args.weights} if args.weights else {}}
     trackers = {n: make_frontend(n, args.features, **opts.get(n, {})) for n in names}
+    if args.inner_coarse_radius is not None:
+        for n in [n for n in names if n in ("learned", "ncc")]:
+            trackers[f"{n}, inner_coarse_radius {args.inner_coarse_radius}"] = make_frontend(
+                n, args.features, inner_coarse_radius=args.inner_coarse_radius, **opts.get(n, {}))
     out = ["# Tracking accuracy", "", f"command: `{' '.join(['python eval/tracking_accuracy.py'] + (argv or sys.argv[1:]))}`", ""]
 
     def section(title, pairs, truth_fn, **kw):
@@ -217,10 +230,10 @@ def main(argv=None) -> int:
             print("\n".join(out[-4:]), flush=True)
 
     scenes = [s for s in args.scenes.split(",") if s]
-    synthetic = synthetic_pairs(scenes, args.frames) if scenes else []
+    synthetic = synthetic_pairs(scenes, args.frames, args.gap) if scenes else []
     analyse("synthetic (used to choose gates)", synthetic, depth_truth)
     ta = data / "tartanair_hospital_P000"
-    if ta.exists():
+    if ta.exists() and not args.synthetic_only:
         pairs = tartanair_pairs(ta, args.pairs)
         analyse("TartanAir hospital (held out)", pairs, depth_truth)
         section("TartanAir hospital P000, consecutive frames, own detectors", pairs, depth_truth)
@@ -234,10 +247,11 @@ def main(argv=None) -> int:
             trackers.clear()
             trackers.update(saved)
     hp = data / "hpatches_v_graffiti"
-    if hp.exists():
+    if hp.exists() and not args.synthetic_only:
         section("HPatches v_graffiti, image 1 -> k (k = 2..6)", hpatches_pairs(hp), homography_truth)
     if scenes:
-        section(f"Synthetic ({', '.join(scenes)}), consecutive frames", synthetic, depth_truth)
+        section(f"Synthetic ({', '.join(scenes)}), " + ("consecutive frames" if args.gap == 1 else f"frames k -> k + {args.gap}"),
+                synthetic, depth_truth)
     if args.out:
         Path(args.out).write_text("\n".join(out) + "\n")
     return 0
