@@ -72,7 +72,8 @@ def test_learned_blank_image_and_border_keypoints(tracker):
     assert not res.valid.any() and np.isfinite(res.cov).all() and np.isfinite(res.kps).all()
 
 
-@pytest.mark.parametrize("shape", [(96, 128), (45, 67)])  # even and odd sides (half-resolution rounding)
+# even and odd sides (half-resolution rounding); 150 rows: three strips of INFER_STRIP_ROWS, the last partial
+@pytest.mark.parametrize("shape", [(96, 128), (45, 67), (150, 70)])
 def test_inference_path_equals_the_training_forward(shape):
     import torch
 
@@ -85,6 +86,23 @@ def test_inference_path_equals_the_training_forward(shape):
         logits, desc = net(torch.from_numpy(img)[None, None])
     score, rows = fast.infer(img)
     assert score.shape == tuple(desc.shape[-2:]) and rows.shape == (score.size, desc.shape[1])
+    np.testing.assert_allclose(score, logits[0, 0].numpy(), atol=1e-5)
+    np.testing.assert_allclose(rows, channels_last_unit(desc), atol=1e-5)
+
+
+def test_separable_network_is_smaller_and_infers_as_its_forward():
+    import torch
+
+    from momentba_plugin.frontend.network import DescriptorNet, NetworkConfig, channels_last_unit
+
+    torch.manual_seed(0)
+    net = DescriptorNet(NetworkConfig(separable=True)).eval()
+    full = DescriptorNet(NetworkConfig()).eval()
+    assert sum(p.numel() for p in net.parameters()) < 0.5 * sum(p.numel() for p in full.parameters())
+    img = cv2.GaussianBlur(np.random.default_rng(5).random((150, 70)).astype(np.float32), (0, 0), 1.0)
+    with torch.inference_mode():
+        logits, desc = net(torch.from_numpy(img)[None, None])
+    score, rows = net.to(memory_format=torch.channels_last).infer(img)
     np.testing.assert_allclose(score, logits[0, 0].numpy(), atol=1e-5)
     np.testing.assert_allclose(rows, channels_last_unit(desc), atol=1e-5)
 
@@ -247,3 +265,15 @@ def test_ratio_test_removes_wrong_tracks_on_synthetic_pairs():
     assert wrong_rejected > 3.0 * wrong_kept, counts
     assert kept_good / kept > good_off / valid_off + 0.003, counts
     assert kept_good >= 0.85 * good_off, counts
+
+
+def test_shipped_alternative_weights_load_by_name_and_a_wrong_name_is_a_clear_error():
+    net, meta = load_network("separable")
+    assert meta["network"]["separable"] and net.config.separable
+    net, meta = load_network("handheld")
+    assert not net.config.separable and meta["training"]["real_fraction"] > 0
+    tracker = SimilarityTracker("learned", 50, weights="separable")
+    img = cv2.GaussianBlur(np.random.default_rng(6).random((96, 128)).astype(np.float32), (0, 0), 1.5)
+    assert len(tracker.detect(img)) > 0
+    with pytest.raises(ConfigError, match="separabel"):
+        load_network("separabel")

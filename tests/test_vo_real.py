@@ -32,3 +32,15 @@ def test_kitti_s1_tracked_and_twice_as_accurate_as_opencv(tmp_path):
     # SSE-only settings (7e-10 apart; TartanAir P000 cells moved by <= 1.4e-4 relative), so the bound's
     # 7.7 % headroom is not spent by the instruction set; another CPU was reported 6.7 % off on TartanAir
     assert r["r_rel"] < 0.5 * 0.090
+
+
+@pytest.mark.parametrize("frontend", ["ncc", "learned"])
+def test_tartanair_p000_tracked_and_twice_as_accurate_as_opencv(tmp_path, frontend):
+    seq = load_sequence(data_path("tartanair_hospital_P000"))
+    run_sequence(seq, tmp_path, VOConfig().with_frontend(frontend), quiet=True)
+    r = evaluate_run(seq, tmp_path)
+    # anisotropic, seeds 0-2: ncc 184/189 frames, r_rel 0.112 +- 0.043 deg/frame, learned 184/189,
+    # 0.089 +- 0.002 (docs/results.md); the SSE-only settings moved them by <= 1.4e-4 relative
+    # (docs/testing.md). OpenCV's two-view reference gets 0.868 on this clip, ORB-SLAM-style ORB 1.07
+    assert r["tracked_fraction"] >= 0.9
+    assert r["r_rel"] < 0.5 * 0.868

@@ -22,12 +22,20 @@ from momentba_plugin.frontend.windows import PaddedMap
 
 WEIGHTS_FILE = "descriptor_net.pt"
 CONFIG_FILE = "descriptor_net.yaml"
+#: weights shipped besides the default, by name (a subfolder of momentba_plugin/weights/):
+#: "separable", the NetworkConfig.separable network (faster, a few valid tracks fewer;
+#: docs/frontend-and-training.md "A faster network"); "handheld", the default network trained with
+#: real handheld frames among its pairs (docs/frontend-and-training.md "Trained with real frames")
+PACKAGED_WEIGHTS = ("separable", "handheld")
 
 
 def load_network(weights_dir=None):
-    """(DescriptorNet in eval mode, its YAML metadata dict) from `weights_dir` or the package."""
+    """(DescriptorNet in eval mode, its YAML metadata dict) from `weights_dir` (a folder written by
+    `momentba train descriptors`, or a name in PACKAGED_WEIGHTS) or, with None, the shipped default."""
     if weights_dir is None:
         root = resources.files("momentba_plugin.weights")
+    elif str(weights_dir) in PACKAGED_WEIGHTS:
+        root = resources.files("momentba_plugin.weights") / str(weights_dir)
     else:
         root = Path(weights_dir)
     weights, config = root / WEIGHTS_FILE, root / CONFIG_FILE

@@ -17,16 +17,22 @@ import torch.nn.functional as F
 
 #: the network's output maps are at this stride (image px per map cell).
 STRIDE = 2
+#: `DescriptorNet.infer` runs the fuse layer and the heads on strips of this many half-resolution rows
+#: (640 px wide: 320 cells x 32 rows x 32 channels = 1.3 MB of features per strip, in cache)
+INFER_STRIP_ROWS = 32
 
 
 @dataclass(frozen=True)
 class NetworkConfig:
-    """Channel widths: c1 (full res), c2 (1/2), c4 (1/4); desc_dim: descriptor length."""
+    """Channel widths: c1 (full res), c2 (1/2), c4 (1/4); desc_dim: descriptor length; separable:
+    the 3x3 layers that keep their width (one at 1/2, two at 1/4 resolution) as depthwise 3x3 +
+    pointwise 1x1 (a quarter less network time at 640x480; docs/frontend-and-training.md)."""
 
     c1: int = 8
     c2: int = 16
     c4: int = 32
     desc_dim: int = 16
+    separable: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -34,6 +40,12 @@ class NetworkConfig:
 
 def _conv(cin, cout, stride=1):
     return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1), nn.ReLU(inplace=True))
+
+
+def _separable_conv(channels):
+    """A 3x3 layer of `channels` -> `channels` as a depthwise 3x3 and a pointwise 1x1, then ReLU."""
+    return nn.Sequential(nn.Conv2d(channels, channels, 3, 1, 1, groups=channels),
+                         nn.Conv2d(channels, channels, 1), nn.ReLU(inplace=True))
 
 
 class DescriptorNet(nn.Module):
@@ -46,8 +58,9 @@ class DescriptorNet(nn.Module):
         self.config = config
         c1, c2, c4, d = config.c1, config.c2, config.c4, config.desc_dim
         self.full = _conv(1, c1)
-        self.down2 = nn.Sequential(_conv(c1, c2, 2), _conv(c2, c2))
-        self.down4 = nn.Sequential(_conv(c2, c4, 2), _conv(c4, c4), _conv(c4, c4))
+        same = _separable_conv if config.separable else (lambda c: _conv(c, c))
+        self.down2 = nn.Sequential(_conv(c1, c2, 2), same(c2))
+        self.down4 = nn.Sequential(_conv(c2, c4, 2), same(c4), same(c4))
         self.fuse = nn.Sequential(nn.Conv2d(c2 + c4, c4, 1), nn.ReLU(inplace=True))
         self.desc_head = nn.Conv2d(c4, d, 1)
         self.score_head = nn.Conv2d(c4, 1, 1)
@@ -64,11 +77,14 @@ class DescriptorNet(nn.Module):
     def infer(self, image: np.ndarray, bf16: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """`forward` of one (H, W) float32 image for CPU inference: (score logits (h, w), unit-length
         descriptors (h*w, D), cell (j, i) in row j*w + i), the same values as forward + normalisation
-        up to float rounding (see the tests) and about 15% cheaper, as it runs channels-last (call
+        up to float rounding (see the tests) and cheaper, as it runs channels-last (call
         `.to(memory_format=torch.channels_last)` on the module first, else it is slower), does the
         one-channel first layer as OpenCV 3x3 filters (torch's convolution is slow with one input
-        channel), the 1x1 fuse layer as two matrix products on the half-resolution and upsampled
-        features (no concatenation) and both heads as one product, giving the descriptor rows directly.
+        channel), and the 1x1 fuse layer as two matrix products without the concatenation: its
+        quarter-resolution part before the bilinear upsampling (both are linear, so they commute),
+        its half-resolution part, the ReLU, the heads and the descriptors' normalisation on strips of
+        `INFER_STRIP_ROWS` rows whose features stay in cache (timings in
+        docs/frontend-and-training.md, "Speed").
 
         bf16: run the 3x3 convolutions at 1/2 and 1/4 resolution in bfloat16 (CPU autocast; oneDNN
         accumulates in float32), the fuse layer and the heads in float32. About 2x faster for those
@@ -85,18 +101,25 @@ class DescriptorNet(nn.Module):
             half = self.down2(hwc.permute(2, 0, 1)[None])  # an NCHW view of channels-last memory
             quarter = self.down4(half)
         half, quarter = half.float(), quarter.float()  # no copy in float32
-        up = F.interpolate(quarter, size=half.shape[-2:], mode="bilinear", align_corners=False)
         h, w = half.shape[-2:]
-        rows = lambda t: t[0].permute(1, 2, 0).reshape(h * w, -1)  # channels-last -> (h*w, C) view
+        rows = lambda t: t[0].permute(1, 2, 0).reshape(-1, t.shape[1])  # channels-last -> (cells, C) view
         fuse, c2 = self.fuse[0], half.shape[1]
-        weight = fuse.weight[:, :, 0, 0]
-        feat = torch.addmm(fuse.bias, rows(half), weight[:, :c2].T).addmm_(rows(up), weight[:, c2:].T).relu_()
-        heads_w = torch.cat([self.score_head.weight, self.desc_head.weight])[:, :, 0, 0]
-        heads_b = torch.cat([self.score_head.bias, self.desc_head.bias])
-        out = torch.addmm(heads_b, feat, heads_w.T)  # (h*w, 1 + D)
-        desc = out[:, 1:]
-        desc = desc / torch.linalg.vector_norm(desc, dim=1, keepdim=True).clamp_min(1e-12)
-        return out[:, 0].reshape(h, w).numpy(), desc.numpy()
+        fuse_half, fuse_quarter = fuse.weight[:, :c2, 0, 0].T, fuse.weight[:, c2:, 0, 0].T
+        # the fuse layer's quarter-resolution half (and its bias) applied before the upsampling, which
+        # is linear per channel, so at a quarter of the cells: (hq*wq, c4), seen as (1, c4, hq, wq)
+        q = torch.addmm(fuse.bias, rows(quarter), fuse_quarter)
+        q = q.reshape(1, *quarter.shape[-2:], -1).permute(0, 3, 1, 2)
+        feat = rows(F.interpolate(q, size=(h, w), mode="bilinear", align_corners=False))  # (h*w, c4)
+        half_rows = rows(half)
+        score, desc = torch.empty(h * w, 1), torch.empty(h * w, self.desc_head.out_channels)
+        score_w, desc_w = self.score_head.weight[:, :, 0, 0].T, self.desc_head.weight[:, :, 0, 0].T
+        step = INFER_STRIP_ROWS * w
+        for a in range(0, h * w, step):  # strips of rows, so that each one's features stay in cache
+            f = feat[a:a + step].addmm_(half_rows[a:a + step], fuse_half).relu_()
+            torch.addmm(self.score_head.bias, f, score_w, out=score[a:a + step])
+            d = torch.addmm(self.desc_head.bias, f, desc_w, out=desc[a:a + step])
+            d /= torch.linalg.vector_norm(d, dim=1, keepdim=True).clamp_min_(1e-12)
+        return score.reshape(h, w).numpy(), desc.numpy()
 
 
 def bf16_is_fast() -> bool:
