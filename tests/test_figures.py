@@ -122,3 +122,25 @@ def test_ellipses_are_drawn_coloured_by_class_or_anisotropy(tmp_path):
         assert img is not None and img.shape[1] > 500
     colour = cv2.imread(str(a)).astype(int)
     assert (np.abs(colour[..., 2] - colour[..., 1]) > 80).any()  # coloured ellipses over the grey frame
+
+
+def test_training_curve_of_both_log_layouts_and_a_log_without_header(tmp_path):
+    from importlib import resources
+
+    from momentba_plugin.errors import ConfigError
+
+    weights = resources.files("momentba_plugin.weights")
+    for name, log in (("default", weights / "training_log.txt"), ("separable", weights / "separable" / "training_log.txt")):
+        columns = figures.read_training_log(log)
+        assert columns["step"][-1] == 2400 and len(columns["step"]) == 48
+        assert (0 <= columns["acc3"]).all() and (columns["acc3"] <= 1).all()
+        img = cv2.imread(str(figures.plot_training_curve(log, tmp_path / f"{name}.png")))
+        assert img is not None and img.shape[1] > 600 and img.std() > 5  # drawn, not blank
+    assert "tau_cov" in figures.read_training_log(weights / "separable" / "training_log.txt")
+    bad = tmp_path / "bad.txt"
+    bad.write_text("50 1.0 2.0\n")
+    with pytest.raises(ConfigError, match="header"):
+        figures.read_training_log(bad)
+    bad.write_text("# step loss ce\n50 1.0\n")
+    with pytest.raises(ConfigError, match="3 columns"):
+        figures.read_training_log(bad)

@@ -1,5 +1,6 @@
 """Descriptor training: exact pair geometry (homography and render pairs), the moment NLL term,
 reproducibility from a seed, resume, the CLI short mode."""
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -20,7 +21,6 @@ TINY = dict(steps=4, batch=2, points=16, crop=(64, 96), render_fraction=0.0, pai
 
 def test_homography_pair_points_show_the_same_content():
     """Patches at points_a in A and at points_b in B agree (NCC), far better than at shuffled points."""
-    import cv2
     rng = np.random.default_rng(0)
     pair = homography_pair(rng, procedural_image(rng, 224, 288), (160, 224), 64, border=12)
     inside = ((pair.points_b > 12) & (pair.points_b < [211, 147])).all(1)
@@ -44,7 +44,6 @@ def test_homography_pair_points_show_the_same_content():
 
 
 def _patch_ncc(img_a, pts_a, img_b, pts_b, size=9):
-    import cv2
 
     def patches(img, pts):
         return np.stack([cv2.getRectSubPix(img, (size, size), (float(x), float(y))).ravel() for x, y in pts])
@@ -169,7 +168,6 @@ def test_render_pairs_in_batches_are_reproducible(tmp_path, monkeypatch):
 
 
 def test_random_homography_maps_corners_consistently_with_cv2():
-    import cv2
     H = random_homography(np.random.default_rng(1), 100, 150)
     pts = np.array([[0.0, 0.0], [149.0, 0.0], [30.5, 70.25]])
     np.testing.assert_allclose(apply_homography(H, pts), cv2.perspectiveTransform(pts[None], H)[0], atol=1e-9)
@@ -258,6 +256,7 @@ def test_cli_short_mode_reproduces_a_working_model(tmp_path):
     assert main(["train", "descriptors", "--out", str(tmp_path), "--short", "--quiet"]) == 0
     meta = yaml.safe_load((tmp_path / "descriptor_net.yaml").read_text())
     assert 0.002 <= meta["tau"] <= 0.5 and "calibration" in meta
+    assert cv2.imread(str(tmp_path / "training_curve.png")) is not None
     rng = np.random.default_rng(2)
     big = procedural_image(rng, 300, 380)
     a, b = big[20:260, 20:340], big[25:265, 28:348]  # B(x) = A(x + (8, 5))  ->  match = x - (8, 5)

@@ -60,3 +60,14 @@ def test_viz_colour_by_label_needs_labels(tmp_path, capsys):
     assert main(["viz", "covariances", str(folder), "--frame", "1", "--frontend", "ncc", "--quiet",
                  "--out", str(tmp_path / "y.png")]) == 0
     assert (tmp_path / "y.png").exists() and capsys.readouterr().out == ""
+
+
+def test_viz_training_draws_a_weights_folders_log_and_names_a_missing_one(tmp_path, capsys):
+    from importlib import resources
+
+    log = resources.files("momentba_plugin.weights") / "training_log.txt"
+    out = tmp_path / "curve.png"
+    assert main(["viz", "training", str(log), "--out", str(out)]) == 0
+    assert cv2.imread(str(out)) is not None and "wrote" in capsys.readouterr().out
+    assert main(["viz", "training", str(tmp_path / "missing.txt")]) == 2
+    assert "LOG: no such file" in capsys.readouterr().err and not (tmp_path / "training_curve.png").exists()

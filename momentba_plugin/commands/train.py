@@ -4,7 +4,8 @@ descriptors: trains the learned tracker's network on synthetic pairs and, where 
 `real_images`, on homography pairs of real frames (never on the evaluation clips), from scratch or
 from `init_weights`, then calibrates the softmax temperature tau on held-out synthetic pairs (NEES ~ 2;
 or ships the tau learned by the moment NLL, `tau_from: nll`) and writes DIR/descriptor_net.pt, DIR/descriptor_net.yaml (network, tau, training config) and
-DIR/training_log.txt. Copy those three files into momentba_plugin/weights/ to ship them.
+DIR/training_log.txt, drawn as DIR/training_curve.png. Copy the first three files into
+momentba_plugin/weights/ to ship them.
 
 pose: fine-tunes trained weights (--weights DIR, default the shipped ones) through the
 differentiable BA (`train.pose_tuning`: pose error of a free view in a three-view BA weighted by the
@@ -16,6 +17,9 @@ from __future__ import annotations
 import logging
 
 log = logging.getLogger(__name__)
+
+#: the training curve written beside training_log.txt
+CURVE = "training_curve.png"
 
 
 def add_arguments(parser):
@@ -75,7 +79,13 @@ def _run_descriptors(args, overrides) -> int:
     cfg = TrainConfig.from_dict(overrides, _source(args))
     progress = _progress(args)
     model = train(cfg, args.out, resume=args.resume, progress=progress)
+    from pathlib import Path
+
+    from momentba_plugin.evaluation.figures import plot_training_curve
     from momentba_plugin.train.calibrate import calibrate_tau
+    from momentba_plugin.train.descriptors import LOG
+
+    plot_training_curve(Path(args.out) / LOG, Path(args.out) / CURVE)
 
     pairs = 8 if args.short else 48
     tau, report = calibrate_tau(model.net, seed=cfg.seed + 10_000, pairs=pairs, progress=progress)

@@ -1,4 +1,5 @@
-"""`momentba viz covariances SEQUENCE --frame K [--out PNG]`: the match covariances drawn on a frame.
+"""`momentba viz covariances SEQUENCE --frame K [--out PNG]`: the match covariances drawn on a frame;
+`momentba viz training LOG [--out PNG]`: a `momentba train descriptors` log drawn as its curves.
 
 The VO's own tracker and settings (`VOConfig`, or `--config YAML`; front-end learned unless
 `--frontend ncc` or the config names another) detect keypoints in frame K-1 and track them into
@@ -32,6 +33,10 @@ def add_arguments(parser):
     p.add_argument("--colour", choices=("auto", "label", "anisotropy"), default="auto",
                    help="colour by texture class (label; needs labels/) or anisotropy (auto: label when present)")
     p.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no messages")
+    t = sub.add_parser("training", help="a training_log.txt drawn as its curves (loss terms, argmax accuracy)")
+    t.add_argument("log", metavar="LOG", help="training_log.txt of `momentba train descriptors` (e.g. a weights folder's)")
+    t.add_argument("--out", metavar="PNG", default="training_curve.png", help="image to write (default training_curve.png)")
+    t.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no messages")
 
 
 def covariance_frame(sequence, frame: int, config):
@@ -57,6 +62,26 @@ def covariance_frame(sequence, frame: int, config):
 
 
 def run(args) -> int:
+    if args.what == "training":
+        return _run_training(args)
+    return _run_covariances(args)
+
+
+def _run_training(args) -> int:
+    from pathlib import Path
+
+    from momentba_plugin.errors import ConfigError
+    from momentba_plugin.evaluation.figures import plot_training_curve
+
+    if not Path(args.log).is_file():
+        raise ConfigError(f"LOG: no such file: {args.log}")
+    out = plot_training_curve(args.log, args.out)
+    if not getattr(args, "quiet", False):
+        print(f"wrote {out}")
+    return 0
+
+
+def _run_covariances(args) -> int:
     import numpy as np
 
     from momentba_plugin.errors import ConfigError

@@ -11,6 +11,8 @@
 - `plot_calibration`: predicted sigma against the RMS error of the matches with that sigma (bins of
   equal count), with the line y = x a calibrated covariance follows.
 - `plot_feature_histograms`: histograms of the per-feature-type covariance statistics.
+- `plot_training_curve`: a `momentba train descriptors` log (training_log.txt) as its curves: the
+  loss terms, and the shares of argmax within 1 and 3 px of the truth, against the step.
 """
 from __future__ import annotations
 
@@ -311,5 +313,51 @@ def plot_feature_histograms(samples, path, title: str = "") -> Path:
         ax.set_xlabel(xlabel)
         ax.legend(fontsize=7)
     fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def read_training_log(path) -> dict:
+    """The columns of a training_log.txt as {name: (rows,) float array}, named by its last
+    '# step ...' header line (older logs have fewer columns). A log without that header or with a
+    row of another length is a ConfigError naming the file."""
+    from momentba_plugin.errors import ConfigError
+
+    names, rows = None, []
+    for line in Path(path).read_text().splitlines():
+        if line.startswith("# step "):
+            names = line[2:].split()
+        elif line.strip() and not line.startswith("#"):
+            rows.append([float(x) for x in line.split()])
+    if names is None:
+        raise ConfigError(f"{path}: no '# step ...' header line; not a `momentba train descriptors` log")
+    if any(len(r) != len(names) for r in rows):
+        raise ConfigError(f"{path}: a row does not have the header's {len(names)} columns ({' '.join(names)})")
+    table = np.array(rows, dtype=float).reshape(-1, len(names))
+    return {name: table[:, k] for k, name in enumerate(names)}
+
+
+def plot_training_curve(log_path, path, title: str = "") -> Path:
+    """training_log.txt (`read_training_log`) drawn to `path`: loss, cross-entropy and moment NLL
+    (left), the shares of the argmax within 1 and 3 px (right), per logged step (each row is the
+    mean over the steps since the previous row)."""
+    log = read_training_log(log_path)
+    fig = _figure(10, 3.6)
+    left, right = fig.subplots(1, 2)
+    for name, label in (("loss", "loss"), ("ce", "cross-entropy"), ("nll", "moment NLL"), ("bce", "score BCE")):
+        if name in log:
+            left.plot(log["step"], log[name], label=label)
+    left.set_xlabel("step")
+    left.set_ylabel("loss term")
+    left.legend(fontsize=8)
+    for name, label in (("acc1", "argmax within 1 px"), ("acc3", "argmax within 3 px")):
+        if name in log:
+            right.plot(log["step"], log[name], label=label)
+    right.set_xlabel("step")
+    right.set_ylabel("share of points")
+    right.set_ylim(0, 1)
+    right.legend(fontsize=8)
+    minutes = f", {log['elapsed_s'][-1] / 60:.0f} min" if "elapsed_s" in log and len(log["step"]) else ""
+    fig.suptitle(title or f"{Path(log_path).name}: {int(log['step'][-1]) if len(log['step']) else 0} steps{minutes}")
     fig.tight_layout()
     return _save(fig, path)
