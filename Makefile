@@ -10,7 +10,7 @@ EXTRAS  := test,docs,distributed
 
 venv: $(STAMP)
 
-$(STAMP): setup.cfg pyproject.toml setup.py momentba_plugin/covariance/_fastpeaks.c
+$(STAMP): setup.cfg pyproject.toml setup.py momentba_plugin/covariance/_fastpeaks.c momentba_plugin/frontend/_fastcorr.c
 	test -x $(PY) || python3 -m venv .venv
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet $(TORCH)
@@ -53,11 +53,14 @@ PYSLAM_DATA ?= $(or $(MOMENTBA_DATA),../shared/data)
 IN_PYSLAM   := . $(PYSLAM_HOME)/env.sh && MOMENTBA_REQUIRE_PYSLAM=1
 test-pyslam:
 	PYSLAM_HOME=$(PYSLAM_HOME) bash $(PYSLAM_KIT)/build.sh $(CURDIR)
-	$(PYSLAM_HOME)/venv/bin/python -m pip install --quiet -c $(PYSLAM_HOME)/constraints.txt pytest hypothesis
+	$(PYSLAM_HOME)/venv/bin/python -m pip install --quiet -c $(PYSLAM_HOME)/constraints.txt pytest hypothesis threadpoolctl
 	bash -c '$(IN_PYSLAM) python -m pytest -q -p no:cacheprovider tests/test_pyslam_real.py \
 	  tests/test_pyslam_adapter_install.py tests/test_pyslam_adapter_tracker.py tests/test_pyslam_adapter_ba.py'
 	bash -c '$(IN_PYSLAM) python eval/pyslam_e2e.py --dataset $(PYSLAM_DATA)/kitti_odometry \
 	  --out build/pyslam_e2e --frontends orb2 ncc learned'
+	bash -c '$(IN_PYSLAM) python eval/pyslam_e2e.py --dataset $(PYSLAM_DATA)/tartanair_hospital_P000 \
+	  --out build/pyslam_e2e_tartanair --frontends ncc learned --config adapters/pyslam/weak_texture.yaml \
+	  --max-frames 50 --max-first-frame 40'
 
 # API reference from the docstrings (pdoc, the docs extra) into build/api/ (git-ignored)
 api-docs: $(STAMP)

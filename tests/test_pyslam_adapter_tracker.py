@@ -281,3 +281,24 @@ def test_learned_keypoints_match_at_the_true_shift(images):
     p2 = np.array([k.pt for k in k2])[m.idxs2]
     err = np.linalg.norm(p2 - p1 - SHIFT, axis=1)
     assert len(err) > 30 and (err < 0.5).mean() > 0.8
+
+
+def test_weak_texture_floors_reach_the_features_pyslam_asks_for_before_initialising():
+    """pyslam asks for twice num_features until it has initialised (tracking.py:
+    set_double_num_features; 4000 at its default 2000). On the handheld frames (blank walls, blur;
+    not a test clip) the default detector floors stop at 45-910 keypoints (ncc), which starves
+    pyslam's initializer; adapters/pyslam/weak_texture.yaml's floors give 1489-2644 (measured on
+    every 40th frame). Checked on four of those frames with margins below the measured spread."""
+    import glob
+
+    from adapters.pyslam.run import WEAK_TEXTURE_CONFIG, read_run_config
+    from conftest import data_path
+
+    files = sorted(glob.glob(str(data_path("handheld_unlabelled", "images") / "*.png")))
+    _, options = read_run_config(WEAK_TEXTURE_CONFIG)
+    default = build_tracker(**dict(MOMENTBA_NCC, num_features=4000))
+    weak = build_tracker(**dict(MOMENTBA_NCC, num_features=4000, **options))
+    for path in files[0:480:120]:
+        image = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
+        n_default, n_weak = len(default.detectAndCompute(image)[0]), len(weak.detectAndCompute(image)[0])
+        assert n_default < 1000 and n_weak > 1200 and n_weak > 1.5 * n_default, (path, n_default, n_weak)

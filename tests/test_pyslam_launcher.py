@@ -55,18 +55,37 @@ def test_frames_report_lists_gaps_after_the_first_pose():
     assert run.frames_report([], 5)["first_pose_frame"] is None
 
 
-def test_config_file_may_not_turn_loop_closing_on(tmp_path):
+@pytest.mark.parametrize("text, message", [
+    ("GLOBAL_PARAMETERS:\n  kUseLoopClosing: True\n", "kUseLoopClosing: True is not supported"),
+    ("DATASET: {}\n", "only GLOBAL_PARAMETERS / TRACKER_OPTIONS"),
+    ("TRACKER_OPTIONS:\n  min_texture: [1]\n", "TRACKER_OPTIONS \\['min_texture'\\]"),
+    ("GLOBAL_PARAMETERS: [1]\n", "must be mappings"),
+])
+def test_bad_config_files_are_named(tmp_path, text, message):
     bad = tmp_path / "bad.yaml"
-    bad.write_text("GLOBAL_PARAMETERS:\n  kUseLoopClosing: True\n")
-    with pytest.raises(ConfigError, match="kUseLoopClosing: True is not supported"):
-        run.extra_parameters(bad)
-    other = tmp_path / "other.yaml"
-    other.write_text("DATASET: {}\n")
-    with pytest.raises(ConfigError, match="only GLOBAL_PARAMETERS"):
-        run.extra_parameters(other)
+    bad.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        run.read_run_config(bad)
+
+
+def test_config_file_sections_are_returned(tmp_path):
     good = tmp_path / "good.yaml"
-    good.write_text("GLOBAL_PARAMETERS:\n  kNumMinPointsForNewKf: 20\n")
-    assert run.extra_parameters(good) == {"kNumMinPointsForNewKf": 20}
+    good.write_text("GLOBAL_PARAMETERS:\n  kNumMinPointsForNewKf: 20\nTRACKER_OPTIONS:\n  min_texture: 1.0e-5\n")
+    assert run.read_run_config(good) == ({"kNumMinPointsForNewKf": 20}, {"min_texture": 1e-5})
+    assert run.read_run_config(None) == ({}, {})
+
+
+def test_shipped_weak_texture_config_builds_a_tracker():
+    """adapters/pyslam/weak_texture.yaml: pyslam initializer Parameters and tracker options that the
+    adapter's tracker factory accepts, with lower detector floors than the defaults."""
+    from adapters.pyslam.config import MOMENTBA_NCC, build_tracker
+
+    params, options = run.read_run_config(run.WEAK_TEXTURE_CONFIG)
+    assert params["kInitializerNumMinTriangulatedPoints"] < 150 and "kUseLoopClosing" not in params
+    tracker = build_tracker(**dict(MOMENTBA_NCC, **options))
+    default = build_tracker(**MOMENTBA_NCC)
+    assert tracker.similarity.options.min_texture < default.similarity.options.min_texture
+    assert tracker.similarity.fill_texture < default.similarity.fill_texture
 
 
 def test_arguments_are_checked():

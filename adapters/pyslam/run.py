@@ -50,6 +50,8 @@ PYSLAM_DATASETS = {"kitti": ("KITTI_DATASET", "kitti"), "tartanair": ("TARTANAIR
 EXIT_TIMEOUT = 124
 #: pyslam Parameters set for every run: monocular SLAM without loop closing (the adapters' scope)
 GLOBAL_PARAMETERS = {"kUseLoopClosing": False}
+#: --config for weakly textured wide-angle clips (pyslam initializer Parameters, detector floors)
+WEAK_TEXTURE_CONFIG = Path(__file__).with_name("weak_texture.yaml")
 
 
 def parse_args(argv=None):
@@ -64,8 +66,9 @@ def parse_args(argv=None):
                    help="features per frame (pyslam doubles it until initialised; default 2000, pyslam's KITTI value)")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
     p.add_argument("--config", default=None,
-                   help="optional YAML with a GLOBAL_PARAMETERS mapping of pyslam Parameters to set "
-                        "(kUseLoopClosing stays False)")
+                   help="optional YAML with GLOBAL_PARAMETERS (pyslam Parameters to set; kUseLoopClosing stays "
+                        "False) and TRACKER_OPTIONS (MomentBA tracker settings, ncc / learned only), e.g. "
+                        "adapters/pyslam/weak_texture.yaml")
     p.add_argument("--timeout", type=float, default=1800.0, help="seconds before the run is ended (exit 124)")
     p.add_argument("--pyslam-root", default=None,
                    help="pyslam's repository (default: where `import pyslam` finds it)")
@@ -81,24 +84,31 @@ def parse_args(argv=None):
     return args
 
 
-def extra_parameters(path) -> dict:
-    """GLOBAL_PARAMETERS from the --config YAML ({} without one); kUseLoopClosing may not be turned on."""
+def read_run_config(path) -> tuple[dict, dict]:
+    """(GLOBAL_PARAMETERS, TRACKER_OPTIONS) of the --config YAML (({}, {}) without one).
+    kUseLoopClosing may not be turned on; TRACKER_OPTIONS values must be numbers, strings or
+    booleans (the tracker checks names and ranges when it is built)."""
     if path is None:
-        return {}
+        return {}, {}
     try:
         data = yaml.safe_load(Path(path).read_text()) or {}
     except (OSError, yaml.YAMLError) as exc:
         raise ConfigError(f"--config {path}: cannot read it as YAML ({exc})") from exc
-    unknown = sorted(set(data) - {"GLOBAL_PARAMETERS"})
-    if not isinstance(data, dict) or unknown:
-        raise ConfigError(f"--config {path}: expected a mapping with only GLOBAL_PARAMETERS, got keys {unknown}")
-    params = data.get("GLOBAL_PARAMETERS") or {}
-    if not isinstance(params, dict):
-        raise ConfigError(f"--config {path}: GLOBAL_PARAMETERS must be a mapping of pyslam Parameters")
+    sections = ("GLOBAL_PARAMETERS", "TRACKER_OPTIONS")
+    unknown = sorted(set(data) - set(sections)) if isinstance(data, dict) else ["(not a mapping)"]
+    if unknown:
+        raise ConfigError(f"--config {path}: expected a mapping with only {' / '.join(sections)}, got keys {unknown}")
+    params, options = (data.get(name) or {} for name in sections)
+    if not isinstance(params, dict) or not isinstance(options, dict):
+        raise ConfigError(f"--config {path}: GLOBAL_PARAMETERS and TRACKER_OPTIONS must be mappings")
     if params.get("kUseLoopClosing", False):
         raise ConfigError(f"--config {path}: kUseLoopClosing: True is not supported (loop closing keeps pyslam's "
                           "g2o code and octave weights; the adapters are monocular without loop closing)")
-    return params
+    bad = sorted(k for k, v in options.items() if not isinstance(v, (int, float, str, bool)))
+    if bad:
+        raise ConfigError(f"--config {path}: TRACKER_OPTIONS {bad}: expected single values "
+                          "(write floats with a dot, e.g. 1.0e-5: YAML reads 1e-5 as a string)")
+    return params, options
 
 
 def pyslam_dataset(seq, dataset: Path, work: Path, n_frames: int) -> dict:
@@ -179,8 +189,10 @@ def evaluate(seq, ids, T_wc) -> dict | None:
             "pairs": r["pairs"]}
 
 
-def run_pyslam(args, seq, n_frames: int, config_path: Path, pyslam_root: Path) -> dict:
-    """Build pyslam's Slam (after `install()` for MomentBA) and track every image; returns the report."""
+def run_pyslam(args, seq, n_frames: int, config_path: Path, pyslam_root: Path, tracker_options: dict) -> dict:
+    """Build pyslam's Slam (after `install()` for MomentBA, with ``tracker_options`` added to its
+    tracker config) and track every image; returns the report. ``tracker_options`` are not used
+    for orb2 (pyslam's own tracker)."""
     import adapters.pyslam as momentba_pyslam
     from adapters.pyslam import optimizer
 
@@ -200,6 +212,7 @@ def run_pyslam(args, seq, n_frames: int, config_path: Path, pyslam_root: Path) -
     tracker_config["num_features"] = args.num_features
     if args.frontend != "orb2":
         tracker_config["covariance"] = args.cov
+        tracker_config.update(tracker_options)
     config.feature_tracker_config = tracker_config
     config.loop_detection_config = None
     config.semantic_mapping_config = None
@@ -223,6 +236,8 @@ def run_pyslam(args, seq, n_frames: int, config_path: Path, pyslam_root: Path) -
     T_wc = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
     report = {"frontend": args.frontend, "tracker_config": FRONTENDS[args.frontend],
               "covariance": args.cov if args.frontend != "orb2" else None, "num_features": args.num_features,
+              "tracker_options": tracker_options if args.frontend != "orb2" else {},
+              "global_parameters": dict(getattr(config, "global_parameters", None) or {}),
               "dataset": str(args.dataset), "format": seq.format, "pyslam_commit": momentba_pyslam.PYSLAM_COMMIT,
               "pyslam_root": str(pyslam_root), "seconds": seconds, "states": states,
               "adapted_calls": dict(optimizer.CALLS), **frames_report(ids, n_frames)}
@@ -283,8 +298,9 @@ def main(argv=None) -> int:
         seq = load_sequence(args.dataset)
         n_frames = len(seq) if args.max_frames is None else min(len(seq), args.max_frames)
         root = find_pyslam_root(args.pyslam_root)
-        config_path = write_pyslam_config(seq, args, out / "pyslam", n_frames, extra_parameters(args.config))
-        report = run_pyslam(args, seq, n_frames, config_path, root)
+        params, tracker_options = read_run_config(args.config)
+        config_path = write_pyslam_config(seq, args, out / "pyslam", n_frames, params)
+        report = run_pyslam(args, seq, n_frames, config_path, root, tracker_options)
         (out / "run.json").write_text(json.dumps(report, indent=2))
         rpe = report["rpe"] or {}
         print(f"pyslam {args.frontend}{'' if args.frontend == 'orb2' else ' ' + args.cov}: "
