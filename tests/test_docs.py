@@ -261,6 +261,40 @@ def test_docs_describe_the_software_not_the_work():
     assert not hits, "\n".join(hits)
 
 
+#: a hex word of 7-40 characters with a letter and a digit, not part of a number, path or name
+COMMIT_LIKE = re.compile(r"(?<![.\w/-])(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}(?![\w/-])")
+#: commits of other projects that the docs name (pyslam's tested commits)
+OTHER_PROJECTS_COMMITS = ("8a7b88b", "e7a0628")
+
+
+def commits_of_another_history() -> set[str]:
+    """The commits of docs/evaluation.md's table "Commits named in these docs" (first column)."""
+    text = doc_text(ROOT / "docs" / "evaluation.md").split("## Commits named in these docs", 1)[1]
+    return {h for line in text.splitlines() if line.startswith("| ")
+            for h in re.findall(r"[0-9a-f]{7}", line.split("|")[1])}
+
+
+def test_every_named_commit_is_in_the_history_or_explained():
+    """Every commit-like word in the docs resolves to a commit of this repository, is pyslam's, or
+    is listed (with where its code is now) in docs/evaluation.md's table of other-history commits."""
+    if (ROOT / ".git").exists() is False:
+        pytest.skip("not a git checkout")
+    import subprocess
+
+    listed = commits_of_another_history()
+    assert {"a025b31", "8154235"} <= listed  # the table parses
+    missing = []
+    for doc in DOCS + [ROOT / "adapters" / "pyslam" / "README.md"]:
+        for word in sorted(set(COMMIT_LIKE.findall(doc_text(doc)))):
+            if word[:7] in listed or word.startswith(OTHER_PROJECTS_COMMITS):
+                continue
+            found = subprocess.run(["git", "-C", str(ROOT), "cat-file", "-e", f"{word}^{{commit}}"],
+                                   capture_output=True).returncode == 0
+            if not found:
+                missing.append(f"{doc.relative_to(ROOT)}: {word}")
+    assert not missing, "commits named in the docs but not in the history:\n" + "\n".join(missing)
+
+
 def test_readme_is_short():
     assert len((ROOT / "README.md").read_bytes()) <= 13_000
 
