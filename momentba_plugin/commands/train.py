@@ -8,9 +8,10 @@ DIR/training_log.txt, drawn as DIR/training_curve.png. Copy the first three file
 momentba_plugin/weights/ to ship them.
 
 pose: fine-tunes trained weights (--weights DIR, default the shipped ones) through the
-differentiable BA (`train.pose_tuning`: pose error of a free view in a three-view BA weighted by the
-moment covariances), recalibrates tau the same way, and writes the same three files
-(pose_tuning_log.txt instead of training_log.txt) with the held-out pose error before and after.
+differentiable BA (`train.pose_tuning`: pose error of the free views of a 5-frame window BA weighted
+by the moment covariances), recalibrates tau the same way, and writes the same three files
+(pose_tuning_log.txt instead of training_log.txt) with the held-out pose error before and after
+over up to 120 fixed held-out windows and its change with a 95 % bootstrap interval.
 """
 from __future__ import annotations
 
@@ -107,13 +108,13 @@ def _run_pose(args, overrides) -> int:
     from momentba_plugin.errors import ConfigError
     from momentba_plugin.frontend.learned import CONFIG_FILE, WEIGHTS_FILE, load_network
     from momentba_plugin.train.calibrate import calibrate_tau
-    from momentba_plugin.train.pose_tuning import LOG, PoseTuningConfig, tune
+    from momentba_plugin.train.pose_tuning import LOG, PoseTuningConfig, tune, without_rows
 
     if args.resume:
         raise ConfigError("--resume: `momentba train pose` keeps no checkpoints (a run takes minutes); run it again")
     if args.short:
-        overrides = {"steps": 3, "sequences": 1, "frames": 13, "points": 80, "eval_triplets": 1, "log_every": 1,
-                     "scenes": ["room"], "held_out": ["office"], **overrides}
+        overrides = {"steps": 3, "sequences": 1, "held_out_sequences": 1, "frames": 13, "points": 80, "eval_windows": 1,
+                     "log_every": 1, "scenes": ["room"], "held_out": ["office"], **overrides}
     overrides["seed"] = args.seed
     if args.steps is not None:
         overrides["steps"] = args.steps
@@ -128,9 +129,13 @@ def _run_pose(args, overrides) -> int:
     doc = {**meta, "tau": float(tau), "calibration": report,
            "pose_tuning": {"config": {k: list(v) if isinstance(v, tuple) else v for k, v in vars(cfg).items()},
                            "from_weights": str(args.weights or "shipped"), "tau_during_tuning": float(meta["tau"]),
-                           "held_out_before": result["before"], "held_out_after": result["after"]}}
+                           "held_out_before": without_rows(result["before"]), "held_out_after": without_rows(result["after"]),
+                           "held_out_change": result["change"]}}
     with open(out / CONFIG_FILE, "w") as f:
         yaml.safe_dump(doc, f, sort_keys=False)
-    log.info("wrote %s (tau = %.4f); held-out pose error %.3f -> %.3f deg (see %s)", out, tau,
-             result["before"]["pose_deg"], result["after"]["pose_deg"], out / LOG)
+    change = result["change"]
+    log.info("wrote %s (tau = %.4f); held-out pose error %.3f -> %.3f deg over %d windows, change %+.1f %% "
+             "[%+.1f, %+.1f] (see %s)", out, tau, result["before"]["pose_deg"], result["after"]["pose_deg"],
+             result["before"]["windows"], 100 * change["change"], 100 * change["low"], 100 * change["high"], out / LOG)
     return 0
+

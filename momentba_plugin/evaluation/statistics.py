@@ -131,15 +131,45 @@ def bootstrap_change(pairs: dict, *, n_boot: int = 10000, level: float = 0.95, s
         boot = d[s][rng.integers(len(d[s]), size=(n_boot, len(d[s])))].mean(axis=1)
         low, high = interval(boot)
         per_sequence[s] = {"change": float(d[s].mean()), "low": low, "high": high, "pairs": len(d[s])}
-    drawn = rng.integers(len(names), size=(n_boot, len(names)))
-    means = np.empty(drawn.shape)
-    for j, s in enumerate(names):
-        slots = drawn == j
-        k = int(slots.sum())
-        means[slots] = d[s][rng.integers(len(d[s]), size=(k, len(d[s])))].mean(axis=1)
+    means = _two_stage_means({s: d[s][:, None] for s in names}, n_boot, rng)[..., 0]
     low, high = interval(means.mean(axis=1))
     return {"change": float(np.mean([per_sequence[s]["change"] for s in names])), "low": low, "high": high,
             "sequences": len(names), "pairs": int(sum(len(v) for v in d.values())), "per_sequence": per_sequence}
+
+
+def bootstrap_ratio_of_means(pairs: dict, *, n_boot: int = 10000, level: float = 0.95, seed: int = 0) -> dict:
+    """Relative change of the mean, mean(treatment) / mean(baseline) - 1, and its percentile
+    bootstrap interval, resampled in two stages as `bootstrap_change` does (groups, then their
+    pairs); each group weighs equally (the means are means of group means). Unlike the mean of
+    per-pair changes it is not dominated by pairs with a small baseline.
+    pairs: {group: [(baseline, treatment), ...]}. Returns {change, low, high, baseline, treatment,
+    sequences, pairs} (baseline / treatment: the two means)."""
+    rng = np.random.default_rng(seed)
+    alpha = (1.0 - level) / 2.0
+    columns = {s: np.array(p, float).reshape(-1, 2) for s, p in pairs.items() if p}
+    if not columns:
+        return {"change": None, "low": None, "high": None, "baseline": None, "treatment": None,
+                "sequences": 0, "pairs": 0}
+    b, t = np.mean([c.mean(axis=0) for c in columns.values()], axis=0)
+    means = _two_stage_means(columns, n_boot, rng).mean(axis=1)  # (n_boot, 2)
+    ratio = means[:, 1] / means[:, 0] - 1.0
+    return {"change": float(t / b - 1.0), "low": float(np.quantile(ratio, alpha)),
+            "high": float(np.quantile(ratio, 1.0 - alpha)), "baseline": float(b), "treatment": float(t),
+            "sequences": len(columns), "pairs": int(sum(len(c) for c in columns.values()))}
+
+
+def _two_stage_means(columns: dict, n_boot: int, rng) -> np.ndarray:
+    """(n_boot, groups, m): per bootstrap draw, `len(columns)` groups drawn with replacement, and for
+    each drawn group the column means of its rows (n_g, m) resampled with replacement."""
+    names = list(columns)
+    drawn = rng.integers(len(names), size=(n_boot, len(names)))
+    m = next(iter(columns.values())).shape[1]
+    means = np.empty(drawn.shape + (m,))
+    for j, s in enumerate(names):
+        slots = drawn == j
+        k, n = int(slots.sum()), len(columns[s])
+        means[slots] = columns[s][rng.integers(n, size=(k, n))].mean(axis=1)
+    return means
 
 
 def covariance_changes(rows, baseline: str = "constant", treatment: str = "anisotropic", **bootstrap) -> list:
