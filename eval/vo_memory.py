@@ -2,6 +2,9 @@
 process RSS, the host's time per frame in the block (median and 95th percentile of `process`, ms),
 and with --heap the Python heap (tracemalloc, which slows the run). A bounded host shows flat map
 bytes, RSS and time per frame; only the trajectory (one 4x4 pose per frame, 128 bytes) grows.
+--malloc-trim asks glibc to return its free memory to the system (malloc_trim(0)) before each RSS
+reading and adds the RSS before the trim as a column: RSS that a trim gives back was freed but
+kept by the allocator, not held by the program.
 
     python eval/vo_memory.py [--frames 5000] [--every 500] [--heap]
         the geometric oracle world (no images, so only the host's own state grows), heap on
@@ -14,6 +17,7 @@ Each frame's pose and keyframes are taken from the host as the runner does (`pop
 from __future__ import annotations
 
 import argparse
+import ctypes
 import sys
 import time
 import tracemalloc
@@ -29,6 +33,12 @@ def rss_mib() -> float:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
     return float("nan")
+
+
+def malloc_trim() -> None:
+    """glibc's malloc_trim(0): the allocator returns the free memory of its arenas to the system
+    (Linux with glibc only)."""
+    ctypes.CDLL("libc.so.6").malloc_trim(0)
 
 
 def build(args):
@@ -56,6 +66,8 @@ def main(argv=None) -> int:
                     help="the tracker with --sequence")
     ap.add_argument("--features", type=int, default=300)
     ap.add_argument("--heap", action="store_true", help="trace the Python heap (default on for the oracle world)")
+    ap.add_argument("--malloc-trim", action="store_true",
+                    help="glibc malloc_trim(0) before each RSS reading (the RSS before it as a column too)")
     args = ap.parse_args(argv)
     if args.frames < 1 or args.every < 1:
         ap.error(f"--frames and --every must be >= 1, got {args.frames} and {args.every}")
@@ -63,9 +75,10 @@ def main(argv=None) -> int:
     heap = args.heap or args.sequence is None
     if heap:
         tracemalloc.start()
-    print("| frames | tracked | keyframes in map | map points | map MiB | RSS MiB | ms/frame median | "
-          "ms/frame p95 |" + (" heap MiB (tracemalloc) |" if heap else ""))
-    print("| --- " * (8 + heap) + "|")
+    trim = args.malloc_trim
+    print("| frames | tracked | keyframes in map | map points | map MiB |" + (" RSS MiB before trim |" if trim else "")
+          + " RSS MiB | ms/frame median | ms/frame p95 |" + (" heap MiB (tracemalloc) |" if heap else ""))
+    print("| --- " * (8 + heap + trim) + "|")
     times = []
     for i in range(min(args.frames, len(seq))):
         frame = seq[i]
@@ -77,8 +90,11 @@ def main(argv=None) -> int:
         if len(times) == args.every or i + 1 == min(args.frames, len(seq)):
             ms = 1000.0 * np.array(times)
             row = (f"| {i + 1} | {len(vo.frame_indices)} | {len(vo.map.keyframes)} | {len(vo.map.points)} | "
-                   f"{vo.map.nbytes() / 2**20:.2f} | {rss_mib():.0f} | {np.median(ms):.1f} | "
-                   f"{np.percentile(ms, 95):.1f} |")
+                   f"{vo.map.nbytes() / 2**20:.2f} |")
+            if trim:
+                row += f" {rss_mib():.0f} |"
+                malloc_trim()
+            row += f" {rss_mib():.0f} | {np.median(ms):.1f} | {np.percentile(ms, 95):.1f} |"
             if heap:
                 row += f" {tracemalloc.get_traced_memory()[0] / 2**20:.1f} |"
             print(row, flush=True)
