@@ -2,9 +2,9 @@
 process RSS, the host's time per frame in the block (median and 95th percentile of `process`, ms),
 and with --heap the Python heap (tracemalloc, which slows the run). A bounded host shows flat map
 bytes, RSS and time per frame; only the trajectory (one 4x4 pose per frame, 128 bytes) grows.
---malloc-trim asks glibc to return its free memory to the system (malloc_trim(0)) before each RSS
-reading and adds the RSS before the trim as a column: RSS that a trim gives back was freed but
-kept by the allocator, not held by the program.
+--malloc-trim asks glibc to return its free memory to the system (`frontend.memory.release_freed_memory`,
+malloc_trim(0)) before each RSS reading and adds the RSS before the trim and the trim's time as
+columns: RSS that a trim gives back was freed but kept by the allocator, not held by the program.
 
     python eval/vo_memory.py [--frames 5000] [--every 500] [--heap]
         the geometric oracle world (no images, so only the host's own state grows), heap on
@@ -17,13 +17,13 @@ Each frame's pose and keyframes are taken from the host as the runner does (`pop
 from __future__ import annotations
 
 import argparse
-import ctypes
 import sys
 import time
 import tracemalloc
 
 import numpy as np
 
+from momentba_plugin.frontend.memory import release_freed_memory
 from momentba_plugin.vo import VisualOdometry, config_from_dict
 
 
@@ -33,12 +33,6 @@ def rss_mib() -> float:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
     return float("nan")
-
-
-def malloc_trim() -> None:
-    """glibc's malloc_trim(0): the allocator returns the free memory of its arenas to the system
-    (Linux with glibc only)."""
-    ctypes.CDLL("libc.so.6").malloc_trim(0)
 
 
 def build(args):
@@ -76,9 +70,9 @@ def main(argv=None) -> int:
     if heap:
         tracemalloc.start()
     trim = args.malloc_trim
-    print("| frames | tracked | keyframes in map | map points | map MiB |" + (" RSS MiB before trim |" if trim else "")
+    print("| frames | tracked | keyframes in map | map points | map MiB |" + (" RSS MiB before trim | trim ms |" if trim else "")
           + " RSS MiB | ms/frame median | ms/frame p95 |" + (" heap MiB (tracemalloc) |" if heap else ""))
-    print("| --- " * (8 + heap + trim) + "|")
+    print("| --- " * (8 + heap + 2 * trim) + "|")
     times = []
     for i in range(min(args.frames, len(seq))):
         frame = seq[i]
@@ -92,8 +86,9 @@ def main(argv=None) -> int:
             row = (f"| {i + 1} | {len(vo.frame_indices)} | {len(vo.map.keyframes)} | {len(vo.map.points)} | "
                    f"{vo.map.nbytes() / 2**20:.2f} |")
             if trim:
-                row += f" {rss_mib():.0f} |"
-                malloc_trim()
+                before, t_trim = rss_mib(), time.perf_counter()
+                release_freed_memory()
+                row += f" {before:.0f} | {1000.0 * (time.perf_counter() - t_trim):.1f} |"
             row += f" {rss_mib():.0f} | {np.median(ms):.1f} | {np.percentile(ms, 95):.1f} |"
             if heap:
                 row += f" {tracemalloc.get_traced_memory()[0] / 2**20:.1f} |"

@@ -10,6 +10,9 @@ thresholds makes those blocks come from, and go back to, the heap, which is reus
 
 The setting is process-wide and only changes when memory goes back to the kernel: up to
 `TRIM_THRESHOLD` bytes of freed heap stay mapped. Set MOMENTBA_KEEP_HEAP=0 to leave malloc alone.
+`release_freed_memory` (glibc's malloc_trim(0)) hands every free page back at once: a diagnostic
+that separates memory the program holds from memory the allocator keeps (`eval/vo_memory.py
+--malloc-trim`; docs/vo.md "Long runs").
 """
 from __future__ import annotations
 
@@ -28,6 +31,7 @@ MMAP_THRESHOLD = 32 << 20
 TRIM_THRESHOLD = 256 << 20
 
 _applied: bool | None = None
+_libc = None
 
 
 def keep_freed_memory() -> bool:
@@ -38,14 +42,33 @@ def keep_freed_memory() -> bool:
     return _applied
 
 
+def release_freed_memory() -> bool:
+    """glibc's malloc_trim(0): every free page of the heap goes back to the kernel (the program's
+    own memory is untouched). False where there is no glibc malloc_trim."""
+    trim = getattr(_glibc(), "malloc_trim", None)
+    if trim is None:
+        return False
+    trim(0)
+    return True
+
+
+def _glibc():
+    """The C library (ctypes), or None where it cannot be loaded."""
+    global _libc
+    if _libc is None:
+        try:
+            _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        except OSError:
+            _libc = False
+    return _libc or None
+
+
 def _apply() -> bool:
     if os.environ.get("MOMENTBA_KEEP_HEAP", "1") == "0":
         log.debug("MOMENTBA_KEEP_HEAP=0: malloc thresholds left alone")
         return False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
+    mallopt = getattr(_glibc(), "mallopt", None)
+    if mallopt is None:
         log.debug("no glibc mallopt here: malloc thresholds left alone")
         return False
     ok = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
