@@ -138,3 +138,18 @@ def test_cli_pose_rejects_resume_bad_weights_and_unknown_config_keys(tmp_path, c
     assert main(["train", "pose", "--out", str(tmp_path), "--config", str(bad), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert str(bad) in err and "stpes" in err
+
+
+def test_fresh_window_check_of_a_network_against_itself_finds_no_change(tmp_path, capsys):
+    """eval/pose_window_check.py with the shipped weights on both sides: the same windows and
+    errors, so a change of exactly 0 and not significant."""
+    from conftest import load_script
+
+    config = tmp_path / "tuning.yaml"
+    config.write_text("held_out: [office]\nheld_out_sequences: 2\nframes: 13\nwindow: 3\ngap: 6\n"
+                      "points: 80\neval_windows: 2\nheld_out_stride: 1\n")
+    check = load_script("eval/pose_window_check.py")
+    assert check.main(["--weights", "handheld", "--base", "handheld", "--config", str(config), "--seed", "7"]) == 0
+    out = capsys.readouterr().out
+    assert "change of the mean (renders weigh equally): +0.0 %" in out and "significant: False" in out
+    assert out.count("| base |") == 1 and out.count("| pose-tuned |") == 1
