@@ -33,6 +33,7 @@ def _network():
     return net.train(), float(meta["tau"])
 
 
+@pytest.mark.numerics
 def test_pose_loss_reaches_the_network_through_the_ba(window):
     net, tau = _network()
     cfg = PoseTuningConfig(ce_weight=0.0, points=120)
@@ -45,6 +46,7 @@ def test_pose_loss_reaches_the_network_through_the_ba(window):
     assert 0 < stats["pose_deg"] < 5.0  # BA from near the truth with mostly correct tracks
 
 
+@pytest.mark.numerics
 def test_optimising_the_pose_loss_lowers_it(window):
     net, tau = _network()
     cfg = PoseTuningConfig(ce_weight=0.0, points=120, max_offset=0.0)
@@ -62,6 +64,7 @@ def test_optimising_the_pose_loss_lowers_it(window):
     assert after < 0.8 * before, (before, after)
 
 
+@pytest.mark.numerics
 def test_a_window_of_three_is_the_three_view_problem(window):
     """Frames 0, 6 and 12 alone (the earlier triplet): one free view, and still a gradient."""
     three = type(window)(window.images[[0, 2, 4]], window.T_wc[[0, 2, 4]], window.K, window.kps, window.truth[[1, 3]],
