@@ -243,7 +243,7 @@ def window_loss(net, win: Window, cfg: PoseTuningConfig, tau: float, rng: np.ran
 
 
 def _well_posed_points(T_cw, points, cam_idx, pt_idx, uv, info, K, depth_med, max_depth_ratio=10.0):
-    """(P,) bool: points that a plain (numpy) solve of the same BA keeps in front of camera a and
+    """(P,) bool: points that a plain (numpy) solve of the same BA keeps in front of the first camera and
     closer than max_depth_ratio x the median depth. Wrong tracks that agree with a point at
     infinity make its Hessian block singular, and `ba_layer` then gives no gradient at all; the VO
     culls such points too."""
