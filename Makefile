@@ -10,7 +10,7 @@ EXTRAS  := test,docs,distributed
 
 venv: $(STAMP)
 
-$(STAMP): setup.cfg pyproject.toml setup.py momentba_plugin/covariance/_fastpeaks.c momentba_plugin/frontend/_fastcorr.c
+$(STAMP): setup.cfg pyproject.toml setup.py momentba_plugin/covariance/_fastpeaks.c momentba_plugin/frontend/_fastcorr.c momentba_plugin/ba/_fastba.c
 	test -x $(PY) || python3 -m venv .venv
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet $(TORCH)

@@ -15,9 +15,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from momentba_plugin import checks
+from momentba_plugin.ba import fastba
 from momentba_plugin.ba import jacobians as jac
 from momentba_plugin.ba.problem import MIN_DEPTH, Problem, build_problem
-from momentba_plugin.ba.schur import ReducedSystem, Structure, assemble_gauss_newton, damping_diagonals
+from momentba_plugin.ba.schur import (NormalEquations, ReducedSystem, Structure, assemble_gauss_newton,
+                                      damping_diagonals)
 from momentba_plugin.errors import SolverError
 from momentba_plugin.geometry.lie import se3_exp
 
@@ -76,7 +78,7 @@ class _State:
         # active observations ordered by point (then camera): point sums need no gather
         idx = np.flatnonzero(active)
         self.active = idx[np.lexsort((p.cam[idx], p.pt[idx]))]
-        self.cam, self.pt = p.cam[self.active], p.pt[self.active]
+        self.cam, self.pt = p.cam[self.active].astype(np.int64), p.pt[self.active].astype(np.int64)
         self.uv_t, self.U_t = p.uv[self.active].T.copy(), jac.whitening_rows(p.U[self.active])
         # a free camera / point without any active observation is held fixed (nothing constrains it)
         seen_c = np.bincount(self.cam, minlength=len(p.T_cw)) > 0
@@ -89,6 +91,7 @@ class _State:
         pid[self.free_pts] = np.arange(self.free_pts.size)
         self.structure = Structure.build(cid[self.cam], pid[self.pt], self.free_cams.size, self.free_pts.size)
         self._at = None  # (T, X, rows, Xc, e) of the last estimate evaluated
+        self._errors_at = None  # (T, X, s, depth) of the last estimate evaluated
 
     def residuals(self, T, X):
         """(pose rows (3, 4, O) of `jac.camera_rows`, Xc (3, O), e (2, O)) at (T, X). The last result
@@ -103,11 +106,24 @@ class _State:
         self._at = (T, X, rows, Xc, e)
         return rows, Xc, e
 
+    def squared_errors(self, T, X):
+        """(s = e^2 (O,), camera-frame depth (O,) m) per active observation at (T, X) (in the compiled
+        core where it runs, else from `residuals`); the last result is kept, as `residuals` keeps its."""
+        at = self._errors_at
+        if at is not None and at[0] is T and at[1] is X:
+            return at[2:]
+        if fastba.available():
+            s, depth = fastba.squared_errors(T, X, self.cam, self.pt, self.uv_t, self.U_t, self.prob.K)
+        else:
+            _, Xc, e = self.residuals(T, X)
+            s, depth = (e * e).sum(0), Xc[2]
+        self._errors_at = (T, X, s, depth)
+        return s, depth
+
     def evaluate(self, T, X):
         """(cost, s = e^2 per active observation, min depth)."""
-        _, Xc, e = self.residuals(T, X)
-        s = (e * e).sum(0)
-        return float(jac.huber_rho(s, self.prob.huber_k).sum()), s, Xc[2].min(initial=np.inf)
+        s, depth = self.squared_errors(T, X)
+        return float(jac.huber_rho(s, self.prob.huber_k).sum()), s, depth.min(initial=np.inf)
 
     def linearize(self, T, X, robust_hessian: str = "irls"):
         """Normal equations of the Gauss-Newton model of the Huber cost at (T, X).
@@ -116,7 +132,12 @@ class _State:
         for observations in Huber's linear region the curvature of k|e| along e is zero, so their
         rows are projected onto the direction orthogonal to e, ``w J^T (I - n n^T) J`` (n = e/|e|):
         the exact Hessian of rho(e(x)) up to the residuals' own curvature. The gradient is the same.
+        In the compiled core (`fastba.linearize`) where it runs.
         """
+        if fastba.available():
+            return NormalEquations(self.structure, *fastba.linearize(
+                self.structure, T, X, self.cam, self.pt, self.uv_t, self.U_t, self.prob.K, self.prob.huber_k,
+                robust_hessian == "exact"))
         rows, Xc, e = self.residuals(T, X)
         Jc, Jp = jac.whitened_jacobians(Xc, rows[:, :3], self.U_t, self.prob.K)
         if not np.isfinite(self.prob.huber_k):
@@ -202,10 +223,9 @@ def _levenberg_marquardt(state: _State, T, X, cfg: LMSettings, history: list):
 
 def _classify(prob: Problem, state: _State, T, X, threshold: float) -> np.ndarray:
     """(O,) True for active observations with e^2 <= threshold and positive depth."""
-    _, s, _ = state.evaluate(T, X)
-    _, Xc, _ = state.residuals(T, X)
+    s, depth = state.squared_errors(T, X)
     good = np.zeros(len(prob.cam), dtype=bool)
-    good[state.active] = (s <= threshold) & (Xc[2] > MIN_DEPTH)
+    good[state.active] = (s <= threshold) & (depth > MIN_DEPTH)
     return good
 
 

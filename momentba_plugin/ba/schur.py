@@ -6,7 +6,9 @@ The system ``[[Hcc, Hcp], [Hcp^T, Hpp]] [dc; dp] = [bc; bp]`` is reduced to the 
 (closed-form batched 3x3 Cholesky), ``G = Hcp L^-T`` and the reduction is ``S -= G G^T``, done as
 one BLAS product per chunk of points (points ordered by first camera, so a chunk's cameras form a
 narrow band in a VO window; small problems are a single dense chunk); S is factorised by dense
-Cholesky (scipy).
+Cholesky (scipy). Where the compiled core is built (`fastba`, `ba/_fastba.c`) the linearisation
+(`lm._State.linearize`: residuals, Jacobians, Huber weights, this module's assembly), the reduction (S accumulated per point over the pairs of its observations, no dense chunks) and the
+sparse products of the solve run in it instead; the numpy code here is its reference and fallback.
 """
 from __future__ import annotations
 
@@ -14,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+
+from momentba_plugin.ba import fastba
 
 #: Marquardt scaling: the damping uses diag(H) clipped to this range (as Ceres does).
 DIAG_MIN, DIAG_MAX = 1e-6, 1e32
@@ -69,7 +73,10 @@ class Structure:
 
     ``fc``/``fp`` (O,): free camera / point id of each active observation, -1 when fixed.
     ``chunks``: the points split into groups (ordered by their first camera) whose cameras span a
-    narrow band; each chunk is a `GChunk`, one dense block of G^T.
+    narrow band; each chunk is a `GChunk`, one dense block of G^T (the numpy reduction's).
+    ``cross_cam`` / ``cross_pt`` (B,): free camera / point of each cross observation; ``by_point``
+    (B,) groups those by point, group g = ``by_point[point_starts[g]:point_starts[g + 1]]`` (the
+    compiled reduction's).
     """
 
     n_cam: int
@@ -81,16 +88,25 @@ class Structure:
     cross: np.ndarray          # observations with both a free camera and a free point
     duplicates: bool           # some (camera, point) pair observed twice
     chunks: list
+    cross_cam: np.ndarray
+    cross_pt: np.ndarray
+    by_point: np.ndarray
+    point_starts: np.ndarray
 
     @classmethod
     def build(cls, fc: np.ndarray, fp: np.ndarray, n_cam: int, n_pt: int) -> "Structure":
+        fc, fp = np.ascontiguousarray(fc, np.int64), np.ascontiguousarray(fp, np.int64)
         cam_obs = np.flatnonzero(fc >= 0)
         pt_obs = np.flatnonzero(fp >= 0)
         cross = np.flatnonzero((fc >= 0) & (fp >= 0))
         bc, bp = fc[cross], fp[cross]
         key = bc * max(n_pt, 1) + bp
+        by_point = np.argsort(bp, kind="stable")
+        sorted_pt = bp[by_point]
+        starts = np.r_[np.flatnonzero(np.r_[True, sorted_pt[1:] != sorted_pt[:-1]]) if bp.size else [], bp.size]
         return cls(n_cam, n_pt, fc, fp, Segments(cam_obs, fc[cam_obs], n_cam), Segments(pt_obs, fp[pt_obs], n_pt),
-                   cross, bool(np.unique(key).size < key.size), GChunk.split(bc, bp, n_pt))
+                   cross, bool(np.unique(key).size < key.size), GChunk.split(bc, bp, n_pt), bc, bp,
+                   by_point.astype(np.int64), starts.astype(np.int64))
 
 
 #: Target number of G^T rows (3 per point) in one chunk: big enough for BLAS, small enough that the
@@ -245,6 +261,7 @@ class ReducedSystem:
     point blocks that were not positive definite (their update is held at zero).
     ``point_factors``: optional (P, 3, 3) factors M with ``M^T M`` in place of each Hpp^-1 (e.g.
     `truncated_point_factors`); lam must then be 0 and no point block counts as singular.
+    The reduction runs in the compiled core when `fastba.available`, else in numpy (`_reduce_numpy`).
     """
 
     def __init__(self, ne: NormalEquations, lam: float = 0.0, point_factors: np.ndarray | None = None):
@@ -258,17 +275,31 @@ class ReducedSystem:
             idx3, idx6 = np.arange(3), np.arange(6)
             Hpp[:, idx3, idx3] += lam * Dp
             Hcc[:, idx6, idx6] += lam * Dc
-        if point_factors is None:
+        self.structure = s
+        self.compiled = fastba.available()
+        if self.compiled:
+            S, self.Linv, ok, self._Gt = fastba.reduce(s.cross_cam, s.cross_pt, s.by_point, s.point_starts, Hcc, Hpp,
+                                                       ne.Hcp, point_factors)
+        elif point_factors is None:
             self.Linv, ok = cholesky3_inverse(Hpp)
-            triangular = True
         else:
-            self.Linv, ok, triangular = point_factors, np.ones(P, dtype=bool), False
+            self.Linv, ok = point_factors, np.ones(P, dtype=bool)
         self.singular_points = ~ok
         self.F, self.P = F, P
         self.blocks = []
         if F == 0:
             self.factor = None
             return
+        if not self.compiled:
+            S = self._reduce_numpy(ne, Hcc, triangular=point_factors is None)
+        self.S = S
+        self.factor = scipy.linalg.cho_factor(S, lower=True, check_finite=False)
+        if not np.isfinite(self.factor[0]).all():
+            raise np.linalg.LinAlgError("reduced camera system is not positive definite")
+
+    def _reduce_numpy(self, ne: NormalEquations, Hcc: np.ndarray, triangular: bool) -> np.ndarray:
+        """S = Hcc - G G^T by one dense product per chunk of points (kept in ``blocks`` for `solve`)."""
+        s, F = ne.structure, self.F
         Lb = np.ascontiguousarray(self.Linv[s.fp[s.cross]].transpose(1, 2, 0))  # (3, 3, B): Lb[b, m]
         Hcp = ne.Hcp
         # G^T blocks L^-1 Hcp^T, (3, 6, B); L^-1 is lower triangular, so row i sums over k <= i only
@@ -293,19 +324,21 @@ class ReducedSystem:
         blocks = S.reshape(F, 6, F, 6)
         ar = np.arange(F)
         blocks[ar, :, ar, :] += Hcc
-        self.S = S
-        self.factor = scipy.linalg.cho_factor(S, lower=True, check_finite=False)
-        if not np.isfinite(self.factor[0]).all():
-            raise np.linalg.LinAlgError("reduced camera system is not positive definite")
+        return S
 
     def solve(self, rc: np.ndarray, rp: np.ndarray):
         """Solve for the right-hand sides rc (F, 6), rp (P, 3); returns (dc (F, 6), dp (P, 3))."""
-        z = np.einsum("pij,pj->pi", self.Linv, rp)
+        z = np.ascontiguousarray(np.einsum("pij,pj->pi", self.Linv, rp), np.float64)
         if self.F:
-            rhs = rc.ravel().copy()
+            s = self.structure
+            rhs = np.array(rc, np.float64).ravel()
+            if self.compiled:
+                fastba.reduce_rhs(s.cross_cam, s.cross_pt, self._Gt, z, rhs)
             for ch, band, Gc in self.blocks:
                 rhs[band] -= Gc.T @ z[ch.points].ravel()
             dc = scipy.linalg.cho_solve(self.factor, rhs, check_finite=False)
+            if self.compiled:
+                fastba.back_substitute(s.cross_cam, s.cross_pt, self._Gt, dc, z)
             for ch, band, Gc in self.blocks:
                 z[ch.points] -= (Gc @ dc[band]).reshape(-1, 3)
             dc = dc.reshape(self.F, 6)

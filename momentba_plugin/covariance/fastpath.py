@@ -22,7 +22,6 @@ runs alone).
 from __future__ import annotations
 
 import ctypes
-import importlib.machinery
 import logging
 import os
 import platform
@@ -32,12 +31,13 @@ from typing import NamedTuple
 
 import torch
 
+from momentba_plugin import native
 from momentba_plugin.errors import ConfigError, SolverError
 
 log = logging.getLogger(__name__)
 
-#: set to 1 to disable the compiled kernel (tests of the torch path; users who distrust it)
-ENV_DISABLE = "MOMENTBA_NO_FASTPATH"
+#: set to 1 to disable the compiled kernels (`native.ENV_DISABLE`, re-exported here)
+ENV_DISABLE = native.ENV_DISABLE
 #: sse2 | avx2 | avx512: run that instance of the kernel (unset or empty: the widest the CPU runs)
 ENV_ISA = "MOMENTBA_FASTPATH_ISA"
 #: instance names, by the C side's instance code (mb_instance, mb_supports, mb_select)
@@ -72,30 +72,6 @@ class KernelParams(NamedTuple):
     tiny: float  #: finfo(float32).tiny, as `spectral.spectral_map` uses it
 
 
-def library_path(folder: Path | None = None, name: str = _LIB_NAME) -> Path | None:
-    """The built library `name` in `folder` (default: this kernel, next to this module), with any of
-    the interpreter's extension suffixes, or None."""
-    here = Path(__file__).resolve().parent if folder is None else Path(folder)
-    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
-        path = here / f"{name}{suffix}"
-        if path.is_file():
-            return path
-    return None
-
-
-def open_library(path: Path | None, what: str, fallback: str):
-    """ctypes.CDLL(path), or None (logged: `what` not built / not loadable, `fallback` runs) when path
-    is None or the library does not load."""
-    if path is None:
-        log.debug("%s not built; using %s", what, fallback)
-        return None
-    try:
-        return ctypes.CDLL(str(path))
-    except OSError as exc:
-        log.warning("%s %s could not be loaded (%s); using %s", what, path, exc, fallback)
-        return None
-
-
 def _library():
     """The loaded ctypes library (loaded once), or None when it is absent or broken."""
     if "lib" not in _state:
@@ -106,8 +82,8 @@ def _library():
 
 
 def _load():
-    path = library_path()
-    lib = open_library(path, "covariance fast path", "torch")
+    path = native.library_path(Path(__file__).resolve().parent, _LIB_NAME)
+    lib = native.open_library(path, "covariance fast path", "torch")
     if lib is None:
         return None
     if not hasattr(lib, "mb_abi") or lib.mb_abi() != _ABI or lib.mb_param_count() != len(KernelParams._fields):

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from momentba_plugin import native
 from momentba_plugin.covariance import fastpath
 from momentba_plugin.errors import ConfigError, SolverError
 
@@ -40,8 +41,8 @@ _state: dict = {"threads": 1}
 
 
 def _load():
-    path = fastpath.library_path(Path(__file__).resolve().parent, _LIB_NAME)
-    lib = fastpath.open_library(path, "correlation fast path", "numpy / torch")
+    path = native.library_path(Path(__file__).resolve().parent, _LIB_NAME)
+    lib = native.open_library(path, "correlation fast path", "numpy / torch")
     if lib is None:
         return None
     if not hasattr(lib, "mc_abi") or lib.mc_abi() != _ABI:

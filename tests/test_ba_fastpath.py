@@ -1,0 +1,167 @@
+"""The compiled BA core (ba/_fastba.c via ba/fastba.py) against the numpy code it stands in for.
+
+Each case computes the same quantities twice, with MOMENTBA_NO_FASTPATH=1 (the numpy reference) and
+without it (the kernel). Only the order of the sums differs, so the tolerances are relative to the
+largest entry of each array (measured over 6 seeds x the 4 cases x both Huber modes: at most 8.3e-16
+for the normal equations, 5.6e-15 for the reduced camera matrix S; the LM's solutions of the 113
+local BAs of a 120-frame TartanAir ncc run differ by at most 3.3e-11 in the poses, with the same
+iterations and inliers).
+"""
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.ba_problems import make_problem  # noqa: E402
+from momentba_plugin import native  # noqa: E402
+from momentba_plugin.ba import fastba, solve_ba  # noqa: E402
+from momentba_plugin.ba.lm import _State  # noqa: E402
+from momentba_plugin.ba.problem import build_problem  # noqa: E402
+from momentba_plugin.ba.schur import ReducedSystem, truncated_point_factors  # noqa: E402
+from momentba_plugin.errors import SolverError  # noqa: E402
+
+pytestmark = pytest.mark.skipif(fastba._library() is None, reason="compiled BA core not built (pip install -e .)")
+
+RTOL = 1e-12  # relative to the largest entry of each array: 180x the largest measured (S)
+
+
+@pytest.fixture
+def both(monkeypatch):
+    """run(f) -> (f() on the numpy path, f() in the compiled core)."""
+
+    def run(f):
+        monkeypatch.setenv(native.ENV_DISABLE, "1")
+        assert not fastba.available()
+        ref = f()
+        monkeypatch.delenv(native.ENV_DISABLE)
+        assert fastba.available()
+        return ref, f()
+
+    return run
+
+
+def _close(got, want, rtol=RTOL):
+    got, want = np.asarray(got, float), np.asarray(want, float)
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, want, rtol=0, atol=rtol * max(np.abs(want).max(initial=0.0), 1e-300))
+
+
+def _problem(seed=0, duplicates=False, fixed_points=None, huber=5.991):
+    """A local-BA-like problem with outliers at the perturbed start; ``duplicates``: 40 observations
+    repeated with other pixels (a camera that sees one point twice)."""
+    pb = make_problem(6, 120, seed=seed, outlier_fraction=0.15)
+    cam, pt, uv, info = pb.cam_idx, pb.pt_idx, pb.uv, pb.info
+    if duplicates:
+        rows = np.random.default_rng(seed).choice(len(cam), 40, replace=False)
+        cam, pt = np.r_[cam, cam[rows]], np.r_[pt, pt[rows]]
+        uv, info = np.r_[uv, uv[rows] + 0.7], np.r_[info, info[rows]]
+    prob = build_problem(pb.T_init, pb.points_init, cam, pt, uv, info, pb.K, fixed=(0, 1), fixed_points=fixed_points,
+                         huber=huber)
+    return prob, _State(prob, prob.valid.copy())
+
+
+CASES = [dict(), dict(duplicates=True), dict(fixed_points=np.arange(0, 120, 7)), dict(huber=None)]
+
+
+@pytest.mark.parametrize("case", CASES, ids=["plain", "duplicates", "fixed_points", "no_huber"])
+@pytest.mark.parametrize("mode", ["irls", "exact"])
+def test_linearisation_matches_numpy(both, case, mode):
+    prob, state = _problem(**case)
+    assert case.get("huber", 1) is None or (state.squared_errors(prob.T_cw, prob.points)[0] > prob.huber_k ** 2).any()
+    ref, fast = both(lambda: state.linearize(prob.T_cw, prob.points, mode))
+    for name in ("Hcc", "gc", "Hpp", "gp", "Hcp"):
+        _close(getattr(fast, name), getattr(ref, name))
+
+
+@pytest.mark.parametrize("case", CASES[:3], ids=["plain", "duplicates", "fixed_points"])
+def test_squared_errors_match_numpy(both, case):
+    prob, state = _problem(**case)
+
+    def errors():
+        state._errors_at = None
+        return state.squared_errors(prob.T_cw, prob.points)
+
+    (s0, z0), (s1, z1) = both(errors)
+    _close(s1, s0)
+    np.testing.assert_array_equal(z1, z0)  # the same products and sums in the same order
+
+
+@pytest.mark.parametrize("lam", [0.0, 1e-3])
+@pytest.mark.parametrize("case", CASES[:3], ids=["plain", "duplicates", "fixed_points"])
+def test_reduced_system_and_its_solution_match_numpy(both, case, lam):
+    prob, state = _problem(**case)
+    ne = state.linearize(prob.T_cw, prob.points, "exact")
+    rng = np.random.default_rng(7)
+    rc, rp = rng.standard_normal(ne.gc.shape), rng.standard_normal(ne.gp.shape)
+
+    def reduce_and_solve():
+        system = ReducedSystem(ne, lam)
+        return system.S, system.Linv, system.singular_points, system.solve(rc, rp), system.camera_covariances()
+
+    ref, fast = both(reduce_and_solve)
+    for got, want in zip(fast[:2], ref[:2]):
+        _close(got, want)
+    np.testing.assert_array_equal(fast[2], ref[2])
+    for got, want in zip(fast[3], ref[3]):
+        _close(got, want, 1e-9)  # a solve: the rounding differences times the condition of S
+    _close(fast[4], ref[4], 1e-9)
+
+
+def test_reduction_with_given_point_factors_matches_numpy(both):
+    """The implicit layer's route: M^T M (eigen-truncated) in place of each Hpp^-1."""
+    prob, state = _problem(seed=3)
+    ne = state.linearize(prob.T_cw, prob.points, "exact")
+    M, _, _ = truncated_point_factors(ne.Hpp, 1e-6)
+    ref, fast = both(lambda: ReducedSystem(ne, 0.0, point_factors=M).S)
+    _close(fast, ref)
+
+
+def test_singular_point_blocks_are_flagged_alike(both):
+    """A free point seen by one camera only: its 3x3 block is rank 2, held fixed on both paths."""
+    pb = make_problem(6, 120, seed=4)
+    q = pb.pt_idx[0]
+    keep = (pb.pt_idx != q) | (np.arange(len(pb.pt_idx)) == np.flatnonzero(pb.pt_idx == q).max())
+    assert pb.cam_idx[keep & (pb.pt_idx == q)] >= 2  # seen once, by a free camera
+    prob = build_problem(pb.T_init, pb.points_init, pb.cam_idx[keep], pb.pt_idx[keep], pb.uv[keep], pb.info[keep],
+                         pb.K, fixed=(0, 1))
+    state = _State(prob, prob.valid.copy())
+    ne = state.linearize(prob.T_cw, prob.points, "irls")
+    ref, fast = both(lambda: (ReducedSystem(ne, 0.0).singular_points, ReducedSystem(ne, 0.0).Linv))
+    np.testing.assert_array_equal(fast[0], ref[0])
+    assert fast[0].any()
+    assert not fast[1][fast[0]].any()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_solve_ba_gives_the_numpy_solution(both, seed):
+    pb = make_problem(8, 300, seed=seed, outlier_fraction=0.1)
+    ref, fast = both(lambda: solve_ba(pb.T_init, pb.points_init, pb.cam_idx, pb.pt_idx, pb.uv, pb.info, pb.K,
+                                      fixed=pb.fixed, reject_outliers=True, compute_covariance=True))
+    assert fast.iterations == ref.iterations
+    np.testing.assert_array_equal(fast.inliers, ref.inliers)
+    _close(fast.T_cw, ref.T_cw, 1e-9)
+    _close(fast.points, ref.points, 1e-9)
+    assert fast.cost_final == pytest.approx(ref.cost_final, rel=1e-9)
+    _close(fast.pose_cov, ref.pose_cov, 1e-6)
+
+
+def test_disabled_by_the_environment(monkeypatch):
+    monkeypatch.setenv(native.ENV_DISABLE, "1")
+    assert not fastba.available()
+    monkeypatch.setenv(native.ENV_DISABLE, "0")
+    assert fastba.available()
+
+
+def test_an_inconsistent_structure_is_a_solver_error():
+    prob, state = _problem()
+    s = state.structure
+    ne = state.linearize(prob.T_cw, prob.points, "irls")
+    bad = s.cross_pt.copy()
+    bad[3] = s.n_pt + 5
+    with pytest.raises(SolverError, match="mba_reduce found an observation id out of range"):
+        fastba.reduce(s.cross_cam, bad, s.by_point, s.point_starts, ne.Hcc, ne.Hpp, ne.Hcp)
+    with pytest.raises(SolverError, match="mba_squared_errors"):
+        fastba.squared_errors(prob.T_cw, prob.points, state.cam, state.pt + len(prob.points), state.uv_t, state.U_t,
+                              prob.K)
