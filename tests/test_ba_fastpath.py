@@ -16,7 +16,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.ba_problems import make_problem  # noqa: E402
 from momentba_plugin import native  # noqa: E402
-from momentba_plugin.ba import fastba, solve_ba  # noqa: E402
+from momentba_plugin.ba import fastba, solve_ba, solve_pose  # noqa: E402
 from momentba_plugin.ba.lm import _State  # noqa: E402
 from momentba_plugin.ba.problem import build_problem  # noqa: E402
 from momentba_plugin.ba.schur import ReducedSystem, truncated_point_factors  # noqa: E402
@@ -165,3 +165,17 @@ def test_an_inconsistent_structure_is_a_solver_error():
     with pytest.raises(SolverError, match="mba_squared_errors"):
         fastba.squared_errors(prob.T_cw, prob.points, state.cam, state.pt + len(prob.points), state.uv_t, state.U_t,
                               prob.K)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_solve_pose_gives_the_numpy_solution(both, seed):
+    """Pose-only tracking (4 rounds, Huber then plain) with 15 % outliers: the same inliers and pose."""
+    pb = make_problem(4, 400, seed=seed, outlier_fraction=0.15)
+    sees = pb.cam_idx == 3
+    ref, fast = both(lambda: solve_pose(pb.T_init[3], pb.points_true[pb.pt_idx[sees]], pb.uv[sees], pb.info[sees],
+                                        pb.K, compute_covariance=True))
+    assert fast.iterations == ref.iterations
+    np.testing.assert_array_equal(fast.inliers, ref.inliers)
+    assert 0 < fast.n_inliers < sees.sum()
+    _close(fast.T_cw, ref.T_cw, 1e-9)
+    _close(fast.cov, ref.cov, 1e-6)

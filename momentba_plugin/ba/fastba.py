@@ -68,21 +68,22 @@ def _call(name: str, *args) -> None:
         raise SolverError(f"BA fast path: {name} found an observation id out of range (inconsistent structure)")
 
 
-def linearize(structure, T: np.ndarray, X: np.ndarray, cam: np.ndarray, pt: np.ndarray, uv_t: np.ndarray,
-              U_t: np.ndarray, K: np.ndarray, huber_k: float, exact: bool):
+def linearize(fc: np.ndarray, fp: np.ndarray, n_cam: int, n_pt: int, n_cross: int, T: np.ndarray, X: np.ndarray,
+              cam: np.ndarray, pt: np.ndarray, uv_t: np.ndarray, U_t: np.ndarray, K: np.ndarray, huber_k: float,
+              exact: bool):
     """(Hcc (F, 6, 6), gc (F, 6), Hpp (P, 3, 3), gp (P, 3), Hcp (6, 3, B)) of `lm._State.linearize`
     at poses T (M, 4, 4) T_cw and world points X (Pw, 3): observations' pose / point indices cam,
     pt (O,) int64, pixels uv_t (2, O), whitening rows U_t (3, O), K = (fx, fy, cx, cy), Huber
     threshold huber_k on |e| (inf: plain least squares), ``exact``: the exact Huber Hessian's
-    projection (else IRLS); the free ids and sizes from `schur.Structure` ``structure``."""
-    s = structure
+    projection (else IRLS); fc / fp (O,) int64 free camera / point ids (-1: fixed) of F = n_cam
+    cameras and P = n_pt points, B = n_cross observations with both (`schur.Structure`'s)."""
     T, X, uv_t, U_t, K = (_f64(a) for a in (T, X, uv_t, U_t, K))
-    Hcc, gc = np.empty((s.n_cam, 6, 6)), np.empty((s.n_cam, 6))
-    Hpp, gp = np.empty((s.n_pt, 3, 3)), np.empty((s.n_pt, 3))
-    Hcp = np.empty((6, 3, s.cross.size))
-    _call("mba_linearize", len(cam), len(T), len(X), s.n_cam, s.n_pt, s.cross.size, _ptr(cam), _ptr(pt), _ptr(s.fc),
-          _ptr(s.fp), _ptr(T), _ptr(X), _ptr(uv_t), _ptr(U_t), _ptr(K), float(huber_k), int(bool(exact)), _ptr(Hcc),
-          _ptr(gc), _ptr(Hpp), _ptr(gp), _ptr(Hcp))
+    Hcc, gc = np.empty((n_cam, 6, 6)), np.empty((n_cam, 6))
+    Hpp, gp = np.empty((n_pt, 3, 3)), np.empty((n_pt, 3))
+    Hcp = np.empty((6, 3, n_cross))
+    _call("mba_linearize", len(cam), len(T), len(X), n_cam, n_pt, n_cross, _ptr(cam), _ptr(pt), _ptr(fc), _ptr(fp),
+          _ptr(T), _ptr(X), _ptr(uv_t), _ptr(U_t), _ptr(K), float(huber_k), int(bool(exact)), _ptr(Hcc), _ptr(gc),
+          _ptr(Hpp), _ptr(gp), _ptr(Hcp))
     return Hcc, gc, Hpp, gp, Hcp
 
 

@@ -135,9 +135,10 @@ class _State:
         In the compiled core (`fastba.linearize`) where it runs.
         """
         if fastba.available():
-            return NormalEquations(self.structure, *fastba.linearize(
-                self.structure, T, X, self.cam, self.pt, self.uv_t, self.U_t, self.prob.K, self.prob.huber_k,
-                robust_hessian == "exact"))
+            s = self.structure
+            return NormalEquations(s, *fastba.linearize(
+                s.fc, s.fp, s.n_cam, s.n_pt, s.cross.size, T, X, self.cam, self.pt, self.uv_t, self.U_t, self.prob.K,
+                self.prob.huber_k, robust_hessian == "exact"))
         rows, Xc, e = self.residuals(T, X)
         Jc, Jp = jac.whitened_jacobians(Xc, rows[:, :3], self.U_t, self.prob.K)
         if not np.isfinite(self.prob.huber_k):
