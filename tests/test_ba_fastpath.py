@@ -158,13 +158,17 @@ def test_an_inconsistent_structure_is_a_solver_error():
     prob, state = _problem()
     s = state.structure
     ne = state.linearize(prob.T_cw, prob.points, "irls")
-    bad = s.cross_pt.copy()
-    bad[3] = s.n_pt + 5
+    index = s.cross_index
+    bad_pt = index._arrays[1].copy()
+    bad_pt[3] = s.n_pt + 5
     with pytest.raises(SolverError, match="mba_reduce found an observation id out of range"):
-        fastba.reduce(s.cross_cam, bad, s.by_point, s.point_starts, ne.Hcc, ne.Hpp, ne.Hcp)
+        fastba.reduce(fastba.CrossIndex(index._arrays[0], bad_pt, *index._arrays[2:]), ne.Hcc, ne.Hpp, ne.Hcp)
+    beyond = fastba.Observations(state.cam, state.pt + len(prob.points), s.fc, s.fp, s.n_cam, s.n_pt, s.cross.size,
+                                 state.uv_t, state.U_t, prob.K)
     with pytest.raises(SolverError, match="mba_squared_errors"):
-        fastba.squared_errors(prob.T_cw, prob.points, state.cam, state.pt + len(prob.points), state.uv_t, state.U_t,
-                              prob.K)
+        fastba.squared_errors(beyond, prob.T_cw, prob.points)
+    with pytest.raises(SolverError, match="mba_linearize"):
+        fastba.linearize(beyond, prob.T_cw, prob.points, prob.huber_k, True)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -179,3 +183,39 @@ def test_solve_pose_gives_the_numpy_solution(both, seed):
     assert 0 < fast.n_inliers < sees.sum()
     _close(fast.T_cw, ref.T_cw, 1e-9)
     _close(fast.cov, ref.cov, 1e-6)
+
+
+@pytest.mark.numerics
+def test_the_baseline_instance_gives_the_same_numbers(tmp_path, monkeypatch):
+    """The reduction has an AVX2 instance beside the baseline x86-64 one (GCC target_clones, picked
+    by the CPU). The kernel built without it (-DMB_NO_DISPATCH: what a CPU without AVX2 runs) must
+    give bit-identical S, factors and G on the same inputs (no FMA, no reassociation)."""
+    import ctypes
+    import shutil
+    import subprocess
+
+    compiler = shutil.which("gcc")
+    if compiler is None:
+        pytest.skip("no gcc to build the baseline instance")
+    source = Path(fastba.__file__).with_name("_fastba.c")
+    lib_path = tmp_path / "fastba_baseline.so"
+    subprocess.run([compiler, "-O3", "-std=c99", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared",
+                    "-DMB_NO_DISPATCH", str(source), "-o", str(lib_path), "-lm"], check=True)
+    baseline = ctypes.CDLL(str(lib_path))
+    baseline.mba_reduce.argtypes = fastba._library().mba_reduce.argtypes
+    baseline.mba_reduce.restype = ctypes.c_int
+    checked = 0
+    for seed in range(3):
+        for case in CASES[:3]:
+            prob, state = _problem(seed=seed, **case)
+            s = state.structure
+            ne = state.linearize(prob.T_cw, prob.points, "exact")
+            args = (s.cross_index, ne.Hcc, ne.Hpp, ne.Hcp)
+            default = fastba.reduce(*args)
+            with monkeypatch.context() as m:
+                m.setattr(fastba, "_library", lambda: baseline)
+                base = fastba.reduce(*args)
+            for a, b in zip(default, base):
+                np.testing.assert_array_equal(a, b)
+            checked += 1
+    assert checked == 9

@@ -230,7 +230,7 @@ static int cholesky3_inverse(const double *H, double *M)
  * starts[g + 1] - 1] (n_groups groups). Factors: factors_in (P, 3, 3) when given (M^T M in place of
  * Hpp^-1), else the inverse Cholesky factors of Hpp, written to M with ok (P,) (1: positive
  * definite). Writes Gt (B, 3, 6) and S (6F, 6F) = Hcc (block diagonal) - sum G G^T, symmetric.
- * Returns 0, or -1 on an id out of range. */
+ * Returns 0, or -1 on an id or a group out of range. */
 MBA_CLONES int mba_reduce(int64_t F, int64_t P, int64_t B, const int64_t *bc, const int64_t *bp, const int64_t *order,
                const int64_t *starts, int64_t n_groups, const double *Hcc, const double *Hpp,
                const double *Hcp, const double *factors_in, double *M, uint8_t *ok, double *Gt, double *S)
@@ -253,6 +253,13 @@ MBA_CLONES int mba_reduce(int64_t F, int64_t P, int64_t B, const int64_t *bc, co
             for (int k = 0; k < 6; k++)
                 Gt[18 * b + 6 * i + k] = m[3 * i] * Hcp[(3 * k) * B + b] + m[3 * i + 1] * Hcp[(3 * k + 1) * B + b] +
                                           m[3 * i + 2] * Hcp[(3 * k + 2) * B + b];
+    }
+    for (int64_t g = 0; g < n_groups; g++) { /* the grouping must index the B cross observations */
+        if (starts[g] < 0 || starts[g] > starts[g + 1] || starts[g + 1] > B)
+            return -1;
+        for (int64_t u = starts[g]; u < starts[g + 1]; u++)
+            if (order[u] < 0 || order[u] >= B)
+                return -1;
     }
     memset(S, 0, sizeof(double) * n * n);
     for (int64_t g = 0; g < n_groups; g++) { /* -G_p G_p^T into the upper block triangle */

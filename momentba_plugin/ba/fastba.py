@@ -68,60 +68,79 @@ def _call(name: str, *args) -> None:
         raise SolverError(f"BA fast path: {name} found an observation id out of range (inconsistent structure)")
 
 
-def linearize(fc: np.ndarray, fp: np.ndarray, n_cam: int, n_pt: int, n_cross: int, T: np.ndarray, X: np.ndarray,
-              cam: np.ndarray, pt: np.ndarray, uv_t: np.ndarray, U_t: np.ndarray, K: np.ndarray, huber_k: float,
-              exact: bool):
+class Observations:
+    """The arrays of one problem's observations that stay fixed while its estimate changes, made
+    contiguous and their addresses taken once (an address costs about 1.5 us; an LM iteration passes
+    dozens): pose / point indices cam, pt (O,), free camera / point ids fc, fp (O,) (-1: fixed) of
+    n_cam free cameras and n_pt free points, n_cross observations with both (`schur.Structure`'s),
+    pixels uv_t (2, O), whitening rows U_t (3, O), K = (fx, fy, cx, cy)."""
+
+    def __init__(self, cam, pt, fc, fp, n_cam: int, n_pt: int, n_cross: int, uv_t, U_t, K):
+        self._arrays = tuple(np.ascontiguousarray(a, np.int64) for a in (cam, pt, fc, fp)) + tuple(
+            _f64(a) for a in (uv_t, U_t, K))
+        self.n_obs, self.n_cam, self.n_pt, self.n_cross = len(cam), int(n_cam), int(n_pt), int(n_cross)
+        self.cam, self.pt, self.fc, self.fp, self.uv, self.U, self.K = (a.ctypes.data for a in self._arrays)
+
+
+class CrossIndex:
+    """The cross observations of one `schur.Structure` (a free camera and a free point) for the
+    reduction, their addresses taken once: camera / point ids bc, bp (B,), and ``by_point`` (B,)
+    grouping them by point, group g = by_point[point_starts[g]:point_starts[g + 1]]."""
+
+    def __init__(self, bc, bp, by_point, point_starts):
+        self._arrays = tuple(np.ascontiguousarray(a, np.int64) for a in (bc, bp, by_point, point_starts))
+        self.n_cross, self.n_groups = len(bc), len(point_starts) - 1
+        self.bc, self.bp, self.by_point, self.starts = (a.ctypes.data for a in self._arrays)
+
+
+def linearize(obs: Observations, T: np.ndarray, X: np.ndarray, huber_k: float, exact: bool):
     """(Hcc (F, 6, 6), gc (F, 6), Hpp (P, 3, 3), gp (P, 3), Hcp (6, 3, B)) of `lm._State.linearize`
-    at poses T (M, 4, 4) T_cw and world points X (Pw, 3): observations' pose / point indices cam,
-    pt (O,) int64, pixels uv_t (2, O), whitening rows U_t (3, O), K = (fx, fy, cx, cy), Huber
+    at poses T (M, 4, 4) T_cw and world points X (Pw, 3) for the observations ``obs``: Huber
     threshold huber_k on |e| (inf: plain least squares), ``exact``: the exact Huber Hessian's
-    projection (else IRLS); fc / fp (O,) int64 free camera / point ids (-1: fixed) of F = n_cam
-    cameras and P = n_pt points, B = n_cross observations with both (`schur.Structure`'s)."""
-    T, X, uv_t, U_t, K = (_f64(a) for a in (T, X, uv_t, U_t, K))
-    Hcc, gc = np.empty((n_cam, 6, 6)), np.empty((n_cam, 6))
-    Hpp, gp = np.empty((n_pt, 3, 3)), np.empty((n_pt, 3))
-    Hcp = np.empty((6, 3, n_cross))
-    _call("mba_linearize", len(cam), len(T), len(X), n_cam, n_pt, n_cross, _ptr(cam), _ptr(pt), _ptr(fc), _ptr(fp),
-          _ptr(T), _ptr(X), _ptr(uv_t), _ptr(U_t), _ptr(K), float(huber_k), int(bool(exact)), _ptr(Hcc), _ptr(gc),
+    projection (else IRLS)."""
+    T, X = _f64(T), _f64(X)
+    Hcc, gc = np.empty((obs.n_cam, 6, 6)), np.empty((obs.n_cam, 6))
+    Hpp, gp = np.empty((obs.n_pt, 3, 3)), np.empty((obs.n_pt, 3))
+    Hcp = np.empty((6, 3, obs.n_cross))
+    _call("mba_linearize", obs.n_obs, len(T), len(X), obs.n_cam, obs.n_pt, obs.n_cross, obs.cam, obs.pt, obs.fc,
+          obs.fp, _ptr(T), _ptr(X), obs.uv, obs.U, obs.K, float(huber_k), int(bool(exact)), _ptr(Hcc), _ptr(gc),
           _ptr(Hpp), _ptr(gp), _ptr(Hcp))
     return Hcc, gc, Hpp, gp, Hcp
 
 
-def squared_errors(T: np.ndarray, X: np.ndarray, cam: np.ndarray, pt: np.ndarray, uv_t: np.ndarray,
-                   U_t: np.ndarray, K: np.ndarray):
-    """(s (O,) = |e|^2 of the whitened residuals, depth (O,) m: the camera-frame z) per observation, as
-    `lm._State.evaluate` computes them; arguments as `linearize`'s."""
-    T, X, uv_t, U_t, K = (_f64(a) for a in (T, X, uv_t, U_t, K))
-    s, depth = np.empty(len(cam)), np.empty(len(cam))
-    _call("mba_squared_errors", len(cam), len(T), len(X), _ptr(cam), _ptr(pt), _ptr(T), _ptr(X), _ptr(uv_t),
-          _ptr(U_t), _ptr(K), _ptr(s), _ptr(depth))
+def squared_errors(obs: Observations, T: np.ndarray, X: np.ndarray):
+    """(s (O,) = |e|^2 of the whitened residuals, depth (O,) m: the camera-frame z) per observation of
+    ``obs`` at (T, X), as `lm._State.evaluate` computes them."""
+    T, X = _f64(T), _f64(X)
+    s, depth = np.empty(obs.n_obs), np.empty(obs.n_obs)
+    _call("mba_squared_errors", obs.n_obs, len(T), len(X), obs.cam, obs.pt, _ptr(T), _ptr(X), obs.uv, obs.U, obs.K,
+          _ptr(s), _ptr(depth))
     return s, depth
 
 
-def reduce(bc: np.ndarray, bp: np.ndarray, by_point: np.ndarray, point_starts: np.ndarray, Hcc, Hpp, Hcp,
-           factors=None):
+def reduce(index: CrossIndex, Hcc, Hpp, Hcp, factors=None):
     """(S (6F, 6F), M (P, 3, 3), ok (P,) bool, Gt (B, 3, 6)) of `schur.ReducedSystem`: the reduced
-    camera matrix ``Hcc - sum G G^T`` with ``G^T = M Hcp^T`` per cross observation, M the inverse
-    Cholesky factor of each (damped) point block Hpp (zero and ok False where not positive definite)
-    or the given ``factors`` (P, 3, 3). bc / bp (B,) int64: camera / point of each cross observation;
-    ``by_point`` (B,) groups them by point, group g = by_point[point_starts[g]:point_starts[g + 1]]."""
+    camera matrix ``Hcc - sum G G^T`` with ``G^T = M Hcp^T`` per cross observation of ``index``, M
+    the inverse Cholesky factor of each (damped) point block Hpp (zero and ok False where not
+    positive definite) or the given ``factors`` (P, 3, 3)."""
     Hcc, Hpp, Hcp = _f64(Hcc), _f64(Hpp), _f64(Hcp)
-    F, P, B = len(Hcc), len(Hpp), len(bc)
+    F, P, B = len(Hcc), len(Hpp), index.n_cross
     factors = None if factors is None else _f64(factors)
     S, M = np.empty((6 * F, 6 * F)), np.empty((P, 3, 3))
     ok, Gt = np.empty(P, np.uint8), np.empty((B, 3, 6))
-    _call("mba_reduce", F, P, B, _ptr(bc), _ptr(bp), _ptr(by_point), _ptr(point_starts), len(point_starts) - 1,
-          _ptr(Hcc), _ptr(Hpp), _ptr(Hcp), _ptr(factors), _ptr(M), _ptr(ok), _ptr(Gt), _ptr(S))
+    _call("mba_reduce", F, P, B, index.bc, index.bp, index.by_point, index.starts, index.n_groups, _ptr(Hcc), _ptr(Hpp),
+          _ptr(Hcp), _ptr(factors), _ptr(M), _ptr(ok), _ptr(Gt), _ptr(S))
     return S, M, ok.astype(bool), Gt
 
 
-def reduce_rhs(bc, bp, Gt: np.ndarray, z: np.ndarray, rhs: np.ndarray) -> None:
-    """rhs (6F,) -= G z in place (ReducedSystem.solve's reduced right-hand side); z (P, 3)."""
-    F, P = rhs.size // 6, len(z)
-    _call("mba_reduce_rhs", F, P, len(bc), _ptr(bc), _ptr(bp), _ptr(Gt), _ptr(_f64(z)), _ptr(rhs))
+def reduce_rhs(index: CrossIndex, Gt: np.ndarray, z: np.ndarray, rhs: np.ndarray) -> None:
+    """rhs (6F,) float64 -= G z in place (ReducedSystem.solve's reduced right-hand side); z (P, 3)."""
+    z = _f64(z)
+    _call("mba_reduce_rhs", rhs.size // 6, len(z), index.n_cross, index.bc, index.bp, _ptr(Gt), _ptr(z), _ptr(rhs))
 
 
-def back_substitute(bc, bp, Gt: np.ndarray, dc: np.ndarray, z: np.ndarray) -> None:
-    """z (P, 3) -= G^T dc in place (ReducedSystem.solve's back substitution); dc (6F,)."""
-    F, P = dc.size // 6, len(z)
-    _call("mba_back_substitute", F, P, len(bc), _ptr(bc), _ptr(bp), _ptr(Gt), _ptr(_f64(dc)), _ptr(z))
+def back_substitute(index: CrossIndex, Gt: np.ndarray, dc: np.ndarray, z: np.ndarray) -> None:
+    """z (P, 3) float64, C-contiguous -= G^T dc in place (ReducedSystem.solve's back substitution);
+    dc (6F,)."""
+    dc = _f64(dc)
+    _call("mba_back_substitute", dc.size // 6, len(z), index.n_cross, index.bc, index.bp, _ptr(Gt), _ptr(dc), _ptr(z))

@@ -89,7 +89,9 @@ class _State:
         cid[self.free_cams] = np.arange(self.free_cams.size)
         pid = np.full(len(p.points), -1)
         pid[self.free_pts] = np.arange(self.free_pts.size)
-        self.structure = Structure.build(cid[self.cam], pid[self.pt], self.free_cams.size, self.free_pts.size)
+        self.structure = s = Structure.build(cid[self.cam], pid[self.pt], self.free_cams.size, self.free_pts.size)
+        self.observations = fastba.Observations(self.cam, self.pt, s.fc, s.fp, s.n_cam, s.n_pt, s.cross.size, self.uv_t,
+                                                self.U_t, p.K)  # for the compiled core
         self._at = None  # (T, X, rows, Xc, e) of the last estimate evaluated
         self._errors_at = None  # (T, X, s, depth) of the last estimate evaluated
 
@@ -113,7 +115,7 @@ class _State:
         if at is not None and at[0] is T and at[1] is X:
             return at[2:]
         if fastba.available():
-            s, depth = fastba.squared_errors(T, X, self.cam, self.pt, self.uv_t, self.U_t, self.prob.K)
+            s, depth = fastba.squared_errors(self.observations, T, X)
         else:
             _, Xc, e = self.residuals(T, X)
             s, depth = (e * e).sum(0), Xc[2]
@@ -135,10 +137,8 @@ class _State:
         In the compiled core (`fastba.linearize`) where it runs.
         """
         if fastba.available():
-            s = self.structure
-            return NormalEquations(s, *fastba.linearize(
-                s.fc, s.fp, s.n_cam, s.n_pt, s.cross.size, T, X, self.cam, self.pt, self.uv_t, self.U_t, self.prob.K,
-                self.prob.huber_k, robust_hessian == "exact"))
+            return NormalEquations(self.structure, *fastba.linearize(self.observations, T, X, self.prob.huber_k,
+                                                                     robust_hessian == "exact"))
         rows, Xc, e = self.residuals(T, X)
         Jc, Jp = jac.whitened_jacobians(Xc, rows[:, :3], self.U_t, self.prob.K)
         if not np.isfinite(self.prob.huber_k):

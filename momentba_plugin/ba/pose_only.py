@@ -39,34 +39,29 @@ class PoseResult:
     cov: np.ndarray | None = None
 
 
-@dataclass
 class _Observations:
     """The observations of one LM round: world points ``Xw`` (n, 3) m, pixels ``uv_t`` (2, n),
-    whitening rows ``U_t`` (3, n); for the compiled core each one sees pose 0 (free) and a fixed point."""
+    whitening rows ``U_t`` (3, n), ``K`` = (fx, fy, cx, cy); for the compiled core (``compiled``)
+    each one sees pose 0 (free) and a fixed point."""
 
-    Xw: np.ndarray
-    uv_t: np.ndarray
-    U_t: np.ndarray
-
-    def __post_init__(self):
-        n = len(self.Xw)
-        self.Xw_t = self.Xw.T
-        self.cam, self.fc = np.zeros(n, np.int64), np.zeros(n, np.int64)
-        self.pt, self.fp = np.arange(n, dtype=np.int64), np.full(n, -1, np.int64)
+    def __init__(self, Xw: np.ndarray, uv_t: np.ndarray, U_t: np.ndarray, K: np.ndarray):
+        self.Xw, self.Xw_t, self.uv_t, self.U_t, self.K = Xw, Xw.T, uv_t, U_t, K
+        n = len(Xw)
+        self.compiled = fastba.Observations(np.zeros(n), np.arange(n), np.zeros(n), np.full(n, -1), 1, 0, 0, uv_t, U_t,
+                                            K)
 
 
-def _linear_system(T, obs: _Observations, K, k):
+def _linear_system(T, obs: _Observations, k):
     """(H (6, 6), g (6,), cost, min depth) of the IRLS-weighted Gauss-Newton model over the
     observations (in the BA's compiled core, `fastba`, where it runs)."""
     if fastba.available():
-        H, g, _, _, _ = fastba.linearize(obs.fc, obs.fp, 1, 0, 0, T[None], obs.Xw, obs.cam, obs.pt, obs.uv_t, obs.U_t,
-                                         K, k, False)
-        s, depth = fastba.squared_errors(T[None], obs.Xw, obs.cam, obs.pt, obs.uv_t, obs.U_t, K)
+        H, g, _, _, _ = fastba.linearize(obs.compiled, T[None], obs.Xw, k, False)
+        s, depth = fastba.squared_errors(obs.compiled, T[None], obs.Xw)
         return H[0], g[0], float(jac.huber_rho(s, k).sum()), depth.min(initial=np.inf)
     Xc = T[:3, :3] @ obs.Xw_t + T[:3, 3:4]
-    e = jac.whitened_residuals(Xc, obs.uv_t, obs.U_t, K)
+    e = jac.whitened_residuals(Xc, obs.uv_t, obs.U_t, obs.K)
     s = (e * e).sum(0)
-    Jc = jac.whitened_pose_jacobian(Xc, obs.U_t, K)
+    Jc = jac.whitened_pose_jacobian(Xc, obs.U_t, obs.K)
     sw = np.sqrt(jac.huber_weights(s, k))
     A = (Jc * sw).transpose(1, 0, 2).reshape(6, -1)
     return A @ A.T, A @ (e * sw).ravel(), float(jac.huber_rho(s, k).sum()), Xc[2].min(initial=np.inf)
@@ -78,10 +73,10 @@ def _chi2_and_depth(T, Xw_t, uv_t, U_t, K):
     return (e * e).sum(0), Xc[2]
 
 
-def _lm(T, obs: _Observations, K, k, iters):
+def _lm(T, obs: _Observations, k, iters):
     """At most ``iters`` LM iterations on the 6-dof pose; returns (T, iterations done)."""
     lam = 1e-5
-    H, g, cost, _ = _linear_system(T, obs, K, k)
+    H, g, cost, _ = _linear_system(T, obs, k)
     for it in range(1, iters + 1):
         D = np.clip(np.diag(H), 1e-6, 1e32)
         for _ in range(10):
@@ -91,7 +86,7 @@ def _lm(T, obs: _Observations, K, k, iters):
                 lam *= 10.0
                 continue
             T_new = se3_exp(d) @ T
-            H_new, g_new, cost_new, depth = _linear_system(T_new, obs, K, k)
+            H_new, g_new, cost_new, depth = _linear_system(T_new, obs, k)
             if depth > MIN_DEPTH and cost_new < cost:
                 T, H, g, lam = T_new, H_new, g_new, max(lam / 3.0, 1e-12)
                 rel = (cost - cost_new) / max(cost, 1e-300)
@@ -137,7 +132,7 @@ def solve_pose(T_cw, points_w, uv, info, K, *, huber=5.991, rounds=4, iters_per_
     for r in range(rounds):
         k = prob.huber_k if r < 2 else np.inf
         sel = np.flatnonzero(inliers)
-        T, it = _lm(T0.copy(), _Observations(prob.points[sel], uv_t[:, sel], U_t[:, sel]), Kv, k, iters_per_round)
+        T, it = _lm(T0.copy(), _Observations(prob.points[sel], uv_t[:, sel], U_t[:, sel], Kv), k, iters_per_round)
         total += it
         chi2, depth = _chi2_and_depth(T, Xw_t, uv_t, U_t, Kv)
         inliers = usable & (chi2 <= threshold) & (depth > MIN_DEPTH)
@@ -147,7 +142,7 @@ def solve_pose(T_cw, points_w, uv, info, K, *, huber=5.991, rounds=4, iters_per_
     cov = None
     msg = f"{int(usable.sum() - inliers.sum())} of {int(usable.sum())} usable observations are outliers"
     if sel.size:
-        H, _, cost, _ = _linear_system(T, _Observations(prob.points[sel], uv_t[:, sel], U_t[:, sel]), Kv, prob.huber_k)
+        H, _, cost, _ = _linear_system(T, _Observations(prob.points[sel], uv_t[:, sel], U_t[:, sel], Kv), prob.huber_k)
         if compute_covariance:
             try:
                 cov = np.linalg.inv(np.linalg.cholesky(H)).T @ np.linalg.inv(np.linalg.cholesky(H))

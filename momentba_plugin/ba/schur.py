@@ -74,9 +74,8 @@ class Structure:
     ``fc``/``fp`` (O,): free camera / point id of each active observation, -1 when fixed.
     ``chunks``: the points split into groups (ordered by their first camera) whose cameras span a
     narrow band; each chunk is a `GChunk`, one dense block of G^T (the numpy reduction's).
-    ``cross_cam`` / ``cross_pt`` (B,): free camera / point of each cross observation; ``by_point``
-    (B,) groups those by point, group g = ``by_point[point_starts[g]:point_starts[g + 1]]`` (the
-    compiled reduction's).
+    ``cross_index``: the cross observations' free cameras and points grouped by point (the
+    compiled reduction's, `fastba.CrossIndex`).
     """
 
     n_cam: int
@@ -88,10 +87,7 @@ class Structure:
     cross: np.ndarray          # observations with both a free camera and a free point
     duplicates: bool           # some (camera, point) pair observed twice
     chunks: list
-    cross_cam: np.ndarray
-    cross_pt: np.ndarray
-    by_point: np.ndarray
-    point_starts: np.ndarray
+    cross_index: fastba.CrossIndex
 
     @classmethod
     def build(cls, fc: np.ndarray, fp: np.ndarray, n_cam: int, n_pt: int) -> "Structure":
@@ -105,8 +101,8 @@ class Structure:
         sorted_pt = bp[by_point]
         starts = np.r_[np.flatnonzero(np.r_[True, sorted_pt[1:] != sorted_pt[:-1]]) if bp.size else [], bp.size]
         return cls(n_cam, n_pt, fc, fp, Segments(cam_obs, fc[cam_obs], n_cam), Segments(pt_obs, fp[pt_obs], n_pt),
-                   cross, bool(np.unique(key).size < key.size), GChunk.split(bc, bp, n_pt), bc, bp,
-                   by_point.astype(np.int64), starts.astype(np.int64))
+                   cross, bool(np.unique(key).size < key.size), GChunk.split(bc, bp, n_pt),
+                   fastba.CrossIndex(bc, bp, by_point, starts))
 
 
 #: Target number of G^T rows (3 per point) in one chunk: big enough for BLAS, small enough that the
@@ -278,8 +274,7 @@ class ReducedSystem:
         self.structure = s
         self.compiled = fastba.available()
         if self.compiled:
-            S, self.Linv, ok, self._Gt = fastba.reduce(s.cross_cam, s.cross_pt, s.by_point, s.point_starts, Hcc, Hpp,
-                                                       ne.Hcp, point_factors)
+            S, self.Linv, ok, self._Gt = fastba.reduce(s.cross_index, Hcc, Hpp, ne.Hcp, point_factors)
         elif point_factors is None:
             self.Linv, ok = cholesky3_inverse(Hpp)
         else:
@@ -333,12 +328,12 @@ class ReducedSystem:
             s = self.structure
             rhs = np.array(rc, np.float64).ravel()
             if self.compiled:
-                fastba.reduce_rhs(s.cross_cam, s.cross_pt, self._Gt, z, rhs)
+                fastba.reduce_rhs(s.cross_index, self._Gt, z, rhs)
             for ch, band, Gc in self.blocks:
                 rhs[band] -= Gc.T @ z[ch.points].ravel()
             dc = scipy.linalg.cho_solve(self.factor, rhs, check_finite=False)
             if self.compiled:
-                fastba.back_substitute(s.cross_cam, s.cross_pt, self._Gt, dc, z)
+                fastba.back_substitute(s.cross_index, self._Gt, dc, z)
             for ch, band, Gc in self.blocks:
                 z[ch.points] -= (Gc @ dc[band]).reshape(-1, 3)
             dc = dc.reshape(self.F, 6)
