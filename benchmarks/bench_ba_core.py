@@ -97,6 +97,7 @@ def main(argv=None) -> int:
     same = sum(a.iterations == b.iterations and np.array_equal(a.inliers, b.inliers) for a, b in zip(ba0, ba1))
     d_track = max((np.abs(a.T_cw - b.T_cw).max() for a, b in zip(pose0, pose1)), default=0.0)
     same_pose = sum(np.array_equal(a.inliers, b.inliers) for a, b in zip(pose0, pose1))
+    print(f"local BA: {np.mean([r.iterations for r in ba1]):.1f} LM iterations on average")
     print(f"local BA: max |T_cw difference| {d_pose:.1e}, same iterations and inliers in {same} of {len(ba0)}; "
           f"pose-only: max |T_cw difference| {d_track:.1e}, same inliers in {same_pose} of {len(pose0)}")
     return 0

@@ -45,3 +45,18 @@ def open_library(path: Path | None, what: str, fallback: str):
     except OSError as exc:
         log.warning("%s %s could not be loaded (%s); using %s", what, path, exc, fallback)
         return None
+
+
+def load_library(folder: Path, name: str, what: str, fallback: str, abi_function: str, abi: int):
+    """The library `name` in `folder` opened (`library_path`, `open_library`), or None: not built, not
+    loadable, or built from another version of its source (``abi_function()`` != ``abi``; logged
+    with the way to rebuild it)."""
+    path = library_path(folder, name)
+    lib = open_library(path, what, fallback)
+    if lib is None:
+        return None
+    if not hasattr(lib, abi_function) or getattr(lib, abi_function)() != abi:
+        log.warning("%s %s was built from another version of %s.c; rebuild it with `pip install -e .`; using %s",
+                    what, path, name, fallback)
+        return None
+    return lib

@@ -14,15 +14,12 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import logging
 from pathlib import Path
 
 import numpy as np
 
 from momentba_plugin import native
 from momentba_plugin.errors import SolverError
-
-log = logging.getLogger(__name__)
 
 _LIB_NAME = "_fastba"
 #: MBA_ABI of the _fastba.c this module was written for
@@ -32,13 +29,8 @@ _ABI = 1
 @functools.cache
 def _library():
     """The loaded ctypes library (loaded once), or None when it is absent or broken."""
-    path = native.library_path(Path(__file__).resolve().parent, _LIB_NAME)
-    lib = native.open_library(path, "BA fast path", "numpy")
+    lib = native.load_library(Path(__file__).resolve().parent, _LIB_NAME, "BA fast path", "numpy", "mba_abi", _ABI)
     if lib is None:
-        return None
-    if not hasattr(lib, "mba_abi") or lib.mba_abi() != _ABI:
-        log.warning("BA fast path %s was built from another version of _fastba.c; rebuild it with "
-                    "`pip install -e .`; using numpy", path)
         return None
     ptr, i64 = ctypes.c_void_p, ctypes.c_int64
     lib.mba_linearize.argtypes = [i64] * 6 + [ptr] * 9 + [ctypes.c_double, ctypes.c_int] + [ptr] * 5

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import logging
 import os
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -30,8 +29,6 @@ from momentba_plugin import native
 from momentba_plugin.covariance import fastpath
 from momentba_plugin.errors import ConfigError, SolverError
 
-log = logging.getLogger(__name__)
-
 _LIB_NAME = "_fastcorr"
 #: MC_ABI of the _fastcorr.c this module was written for
 _ABI = 3
@@ -41,13 +38,9 @@ _state: dict = {"threads": 1}
 
 
 def _load():
-    path = native.library_path(Path(__file__).resolve().parent, _LIB_NAME)
-    lib = native.open_library(path, "correlation fast path", "numpy / torch")
+    lib = native.load_library(Path(__file__).resolve().parent, _LIB_NAME, "correlation fast path", "numpy / torch",
+                              "mc_abi", _ABI)
     if lib is None:
-        return None
-    if not hasattr(lib, "mc_abi") or lib.mc_abi() != _ABI:
-        log.warning("correlation fast path %s was built from another version of _fastcorr.c; rebuild it with "
-                    "`pip install -e .`; using numpy / torch", path)
         return None
     ptr, i32, i64 = ctypes.c_void_p, ctypes.c_int32, ctypes.c_int64
     lib.mc_ncc_maps.argtypes = [i32, ptr, i32, i32, ptr, ptr, i32, i32, i64, ptr, ptr, ptr, i32, i32, ptr, ptr]
