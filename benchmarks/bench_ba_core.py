@@ -76,10 +76,12 @@ def main(argv=None) -> int:
     from threadpoolctl import threadpool_limits
 
     ba_jobs, pose_jobs = capture(args.sequence, args.frontend, args.max_frames)
+    if not ba_jobs:
+        raise SystemExit(f"{args.sequence}: the VO solved no local BA in {args.max_frames} frames")
     obs = np.array([len(j["cam_idx"]) for j in ba_jobs])
-    print(f"{args.sequence}, {args.frontend}, {args.max_frames} frames: {len(ba_jobs)} local BAs "
-          f"({len(ba_jobs[0]['T_cw']) if ba_jobs else 0}-{max((len(j['T_cw']) for j in ba_jobs), default=0)} "
-          f"keyframes, median {int(np.median(obs)) if obs.size else 0} observations), {len(pose_jobs)} pose-only problems")
+    keyframes = [len(j["T_cw"]) for j in ba_jobs]
+    print(f"{args.sequence}, {args.frontend}, {args.max_frames} frames: {len(ba_jobs)} local BAs ({min(keyframes)}-"
+          f"{max(keyframes)} keyframes, median {int(np.median(obs))} observations), {len(pose_jobs)} pose-only problems")
     best = {False: [np.inf, np.inf], True: [np.inf, np.inf]}
     out = {}
     with threadpool_limits(1):

@@ -6,8 +6,9 @@ The system ``[[Hcc, Hcp], [Hcp^T, Hpp]] [dc; dp] = [bc; bp]`` is reduced to the 
 (closed-form batched 3x3 Cholesky), ``G = Hcp L^-T`` and the reduction is ``S -= G G^T``, done as
 one BLAS product per chunk of points (points ordered by first camera, so a chunk's cameras form a
 narrow band in a VO window; small problems are a single dense chunk); S is factorised by dense
-Cholesky (scipy). Where the compiled core is built (`fastba`, `ba/_fastba.c`) the linearisation
-(`lm._State.linearize`: residuals, Jacobians, Huber weights, this module's assembly), the reduction (S accumulated per point over the pairs of its observations, no dense chunks) and the
+Cholesky (scipy). Where the compiled core is built (`fastba`, `ba/_fastba.c`), the linearisation
+(`lm._State.linearize`: residuals, Jacobians, Huber weights, this module's assembly), the
+reduction (S accumulated per point over the pairs of its observations, no dense chunks) and the
 sparse products of the solve run in it instead; the numpy code here is its reference and fallback.
 """
 from __future__ import annotations
