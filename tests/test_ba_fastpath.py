@@ -86,6 +86,9 @@ def test_squared_errors_match_numpy(both, case):
     (s0, z0), (s1, z1) = both(errors)
     _close(s1, s0)
     np.testing.assert_array_equal(z1, z0)  # the same products and sums in the same order
+    _, s2, z2 = fastba.linearize(state.observations, prob.T_cw, prob.points, prob.huber_k, True)
+    np.testing.assert_array_equal(s2, s1)  # what the linearisation gives on the way is the same
+    np.testing.assert_array_equal(z2, z1)
 
 
 @pytest.mark.parametrize("lam", [0.0, 1e-3])

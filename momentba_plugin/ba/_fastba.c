@@ -23,7 +23,7 @@
 #include <stdint.h>
 #include <string.h>
 
-#define MBA_ABI 1
+#define MBA_ABI 2
 #define PIVOT_RTOL 1e-12 /* schur.PIVOT_RTOL */
 /* an AVX2 instance of the reduction beside the baseline one, picked by the loader: wider vectors of
  * the same IEEE operations in the same order (no FMA, no reassociation), so the same numbers */
@@ -111,11 +111,12 @@ static void mirror_blocks(int64_t F, int64_t P, double *Hcc, double *Hpp)
  * k / |e|; with `exact`, the Hessian rows of the observations with |e|^2 > k^2 projected orthogonal
  * to n = e / |e|. Then the blocks as assembled by schur.assemble_gauss_newton: fc / fp (O,) free
  * ids (-1: fixed); Hcc (F, 6, 6), gc (F, 6), Hpp (P, 3, 3), gp (P, 3), Hcp (6, 3, B) over the cross
- * observations in observation order. Returns 0, or -1 on an id out of range. */
+ * observations in observation order; and, as mba_squared_errors, |e|^2 (before the Huber scaling)
+ * and the depth per observation into s and depth. Returns 0, or -1 on an id out of range. */
 int mba_linearize(int64_t O, int64_t M, int64_t Pw, int64_t F, int64_t P, int64_t B, const int64_t *cam,
                   const int64_t *pt, const int64_t *fc, const int64_t *fp, const double *T, const double *X,
                   const double *uv_t, const double *U_t, const double *K, double huber_k, int exact,
-                  double *Hcc, double *gc, double *Hpp, double *gp, double *Hcp)
+                  double *Hcc, double *gc, double *Hpp, double *gp, double *Hcp, double *s_out, double *depth)
 {
     memset(Hcc, 0, sizeof(double) * 36 * F);
     memset(gc, 0, sizeof(double) * 6 * F);
@@ -152,6 +153,8 @@ int mba_linearize(int64_t O, int64_t M, int64_t Pw, int64_t F, int64_t P, int64_
         }
         double hc[2][6], hp[2][3];
         const double s = e0 * e0 + e1 * e1;
+        s_out[o] = s;
+        depth[o] = z;
         if (robust) {
             const double en = sqrt(s);
             const double sw = sqrt(en <= huber_k ? 1.0 : huber_k / (en > 1e-300 ? en : 1e-300));

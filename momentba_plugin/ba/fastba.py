@@ -23,7 +23,7 @@ from momentba_plugin.errors import SolverError
 
 _LIB_NAME = "_fastba"
 #: MBA_ABI of the _fastba.c this module was written for
-_ABI = 1
+_ABI = 2
 
 
 @functools.cache
@@ -33,7 +33,7 @@ def _library():
     if lib is None:
         return None
     ptr, i64 = ctypes.c_void_p, ctypes.c_int64
-    lib.mba_linearize.argtypes = [i64] * 6 + [ptr] * 9 + [ctypes.c_double, ctypes.c_int] + [ptr] * 5
+    lib.mba_linearize.argtypes = [i64] * 6 + [ptr] * 9 + [ctypes.c_double, ctypes.c_int] + [ptr] * 7
     lib.mba_squared_errors.argtypes = [i64] * 3 + [ptr] * 9
     lib.mba_reduce.argtypes = [i64, i64, i64, ptr, ptr, ptr, ptr, i64] + [ptr] * 8
     lib.mba_reduce_rhs.argtypes = lib.mba_back_substitute.argtypes = [i64, i64, i64] + [ptr] * 5
@@ -86,18 +86,20 @@ class CrossIndex:
 
 
 def linearize(obs: Observations, T: np.ndarray, X: np.ndarray, huber_k: float, exact: bool):
-    """(Hcc (F, 6, 6), gc (F, 6), Hpp (P, 3, 3), gp (P, 3), Hcp (6, 3, B)) of `lm._State.linearize`
-    at poses T (M, 4, 4) T_cw and world points X (Pw, 3) for the observations ``obs``: Huber
-    threshold huber_k on |e| (inf: plain least squares), ``exact``: the exact Huber Hessian's
-    projection (else IRLS)."""
+    """((Hcc (F, 6, 6), gc (F, 6), Hpp (P, 3, 3), gp (P, 3), Hcp (6, 3, B)), s (O,), depth (O,)):
+    the normal equations of `lm._State.linearize` at poses T (M, 4, 4) T_cw and world points X
+    (Pw, 3) for the observations ``obs`` (Huber threshold huber_k on |e|, inf: plain least squares;
+    ``exact``: the exact Huber Hessian's projection, else IRLS), and on the way what
+    `squared_errors` gives at the same estimate."""
     T, X = _f64(T), _f64(X)
     Hcc, gc = np.empty((obs.n_cam, 6, 6)), np.empty((obs.n_cam, 6))
     Hpp, gp = np.empty((obs.n_pt, 3, 3)), np.empty((obs.n_pt, 3))
     Hcp = np.empty((6, 3, obs.n_cross))
+    s, depth = np.empty(obs.n_obs), np.empty(obs.n_obs)
     _call("mba_linearize", obs.n_obs, len(T), len(X), obs.n_cam, obs.n_pt, obs.n_cross, obs.cam, obs.pt, obs.fc,
           obs.fp, _ptr(T), _ptr(X), obs.uv, obs.U, obs.K, float(huber_k), int(bool(exact)), _ptr(Hcc), _ptr(gc),
-          _ptr(Hpp), _ptr(gp), _ptr(Hcp))
-    return Hcc, gc, Hpp, gp, Hcp
+          _ptr(Hpp), _ptr(gp), _ptr(Hcp), _ptr(s), _ptr(depth))
+    return (Hcc, gc, Hpp, gp, Hcp), s, depth
 
 
 def squared_errors(obs: Observations, T: np.ndarray, X: np.ndarray):

@@ -137,8 +137,9 @@ class _State:
         In the compiled core (`fastba.linearize`) where it runs.
         """
         if fastba.available():
-            return NormalEquations(self.structure, *fastba.linearize(self.observations, T, X, self.prob.huber_k,
-                                                                     robust_hessian == "exact"))
+            blocks, s, depth = fastba.linearize(self.observations, T, X, self.prob.huber_k, robust_hessian == "exact")
+            self._errors_at = (T, X, s, depth)
+            return NormalEquations(self.structure, *blocks)
         rows, Xc, e = self.residuals(T, X)
         Jc, Jp = jac.whitened_jacobians(Xc, rows[:, :3], self.U_t, self.prob.K)
         if not np.isfinite(self.prob.huber_k):

@@ -55,8 +55,7 @@ def _linear_system(T, obs: _Observations, k):
     """(H (6, 6), g (6,), cost, min depth) of the IRLS-weighted Gauss-Newton model over the
     observations (in the BA's compiled core, `fastba`, where it runs)."""
     if fastba.available():
-        H, g, _, _, _ = fastba.linearize(obs.compiled, T[None], obs.Xw, k, False)
-        s, depth = fastba.squared_errors(obs.compiled, T[None], obs.Xw)
+        (H, g, _, _, _), s, depth = fastba.linearize(obs.compiled, T[None], obs.Xw, k, False)
         return H[0], g[0], float(jac.huber_rho(s, k).sum()), depth.min(initial=np.inf)
     Xc = T[:3, :3] @ obs.Xw_t + T[:3, 3:4]
     e = jac.whitened_residuals(Xc, obs.uv_t, obs.U_t, obs.K)

@@ -13,6 +13,7 @@ sparse products of the solve run in it instead; the numpy code here is its refer
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,38 +73,53 @@ class Segments:
 class Structure:
     """Which observations touch which free unknowns; fixed for one set of active observations.
 
-    ``fc``/``fp`` (O,): free camera / point id of each active observation, -1 when fixed.
-    ``chunks``: the points split into groups (ordered by their first camera) whose cameras span a
-    narrow band; each chunk is a `GChunk`, one dense block of G^T (the numpy reduction's).
-    ``cross_index``: the cross observations' free cameras and points grouped by point (the
-    compiled reduction's, `fastba.CrossIndex`).
+    ``fc``/``fp`` (O,): free camera / point id of each active observation, -1 when fixed;
+    ``cross`` the observations with both a free camera and a free point. The rest is derived on
+    first use, by the path that needs it: ``cam_seg`` / ``pt_seg`` (`Segments` per free camera /
+    point) and ``duplicates`` (some (camera, point) pair observed twice) for the numpy assembly and
+    reduction; ``chunks``, the points split into groups (ordered by their first camera) whose
+    cameras span a narrow band, each a `GChunk`, one dense block of G^T (the numpy reduction's);
+    ``cross_index``, the cross observations' free cameras and points grouped by point (the compiled
+    reduction's, `fastba.CrossIndex`).
     """
 
     n_cam: int
     n_pt: int
     fc: np.ndarray
     fp: np.ndarray
-    cam_seg: Segments
-    pt_seg: Segments
-    cross: np.ndarray          # observations with both a free camera and a free point
-    duplicates: bool           # some (camera, point) pair observed twice
-    chunks: list
-    cross_index: fastba.CrossIndex
+    cross: np.ndarray
 
     @classmethod
     def build(cls, fc: np.ndarray, fp: np.ndarray, n_cam: int, n_pt: int) -> "Structure":
         fc, fp = np.ascontiguousarray(fc, np.int64), np.ascontiguousarray(fp, np.int64)
-        cam_obs = np.flatnonzero(fc >= 0)
-        pt_obs = np.flatnonzero(fp >= 0)
-        cross = np.flatnonzero((fc >= 0) & (fp >= 0))
-        bc, bp = fc[cross], fp[cross]
-        key = bc * max(n_pt, 1) + bp
+        return cls(n_cam, n_pt, fc, fp, np.flatnonzero((fc >= 0) & (fp >= 0)))
+
+    @functools.cached_property
+    def cam_seg(self) -> Segments:
+        rows = np.flatnonzero(self.fc >= 0)
+        return Segments(rows, self.fc[rows], self.n_cam)
+
+    @functools.cached_property
+    def pt_seg(self) -> Segments:
+        rows = np.flatnonzero(self.fp >= 0)
+        return Segments(rows, self.fp[rows], self.n_pt)
+
+    @functools.cached_property
+    def duplicates(self) -> bool:
+        key = self.fc[self.cross] * max(self.n_pt, 1) + self.fp[self.cross]
+        return bool(np.unique(key).size < key.size)
+
+    @functools.cached_property
+    def chunks(self) -> list:
+        return GChunk.split(self.fc[self.cross], self.fp[self.cross], self.n_pt)
+
+    @functools.cached_property
+    def cross_index(self) -> fastba.CrossIndex:
+        bc, bp = self.fc[self.cross], self.fp[self.cross]
         by_point = np.argsort(bp, kind="stable")
         sorted_pt = bp[by_point]
         starts = np.r_[np.flatnonzero(np.r_[True, sorted_pt[1:] != sorted_pt[:-1]]) if bp.size else [], bp.size]
-        return cls(n_cam, n_pt, fc, fp, Segments(cam_obs, fc[cam_obs], n_cam), Segments(pt_obs, fp[pt_obs], n_pt),
-                   cross, bool(np.unique(key).size < key.size), GChunk.split(bc, bp, n_pt),
-                   fastba.CrossIndex(bc, bp, by_point, starts))
+        return fastba.CrossIndex(bc, bp, by_point, starts)
 
 
 #: Target number of G^T rows (3 per point) in one chunk: big enough for BLAS, small enough that the
