@@ -2,10 +2,9 @@
 
 `linearize`, `squared_errors`, `reduce` and `reduce_rhs` / `back_substitute` compute what
 `lm._State.linearize` (residuals, Jacobians, Huber weights, `schur.assemble_gauss_newton`),
-`lm._State.evaluate`'s residuals, `schur.ReducedSystem` and its
-`solve` compute with numpy (gathers, reductions, one dense product per chunk of points), in loops
-over observations and points. The
-numpy code stays the reference and the fallback: `available` says when the kernel runs (built,
+`lm._State.evaluate`'s residuals, `schur.ReducedSystem` and its `solve` compute with numpy
+(gathers, reductions, one dense product per chunk of points), in loops over observations and
+points. The numpy code stays the reference and the fallback: `available` says when the kernel runs (built,
 loadable, and MOMENTBA_NO_FASTPATH unset). One float64 build, no instruction-set instances (no
 MOMENTBA_FASTPATH_ISA): the same code runs on every x86-64 CPU. Results differ from numpy's by the
 order of the sums only (~1e-15 relative).

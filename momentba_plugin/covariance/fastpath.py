@@ -82,13 +82,13 @@ def _library():
 
 
 def _load():
-    path = native.library_path(Path(__file__).resolve().parent, _LIB_NAME)
-    lib = native.open_library(path, "covariance fast path", "torch")
+    lib = native.load_library(Path(__file__).resolve().parent, _LIB_NAME, "covariance fast path", "torch", "mb_abi",
+                              _ABI)
     if lib is None:
         return None
-    if not hasattr(lib, "mb_abi") or lib.mb_abi() != _ABI or lib.mb_param_count() != len(KernelParams._fields):
-        log.warning("covariance fast path %s was built from another version of _fastpeaks.c; rebuild it with "
-                    "`pip install -e .`; using torch", path)
+    if lib.mb_param_count() != len(KernelParams._fields):
+        log.warning("covariance fast path: the built _fastpeaks.c takes %d parameters, this module passes %d; "
+                    "rebuild it with `pip install -e .`; using torch", lib.mb_param_count(), len(KernelParams._fields))
         return None
     code = int(lib.mb_instance())
     if code == _SSE2_ONLY or (code == _PORTABLE and platform.machine() in ("x86_64", "AMD64")):
@@ -132,7 +132,7 @@ def _requested_code() -> int | None:
     if name not in ISA_CODES:
         raise ConfigError(f"{ENV_ISA}={value!r}: expected one of {', '.join(ISA_CODES)} (or unset: the widest "
                           f"instance of the covariance kernel this CPU runs)")
-    if os.environ.get(ENV_DISABLE, "") == "1":
+    if native.disabled():
         return None
     if name not in supported_instances():
         if not built():
@@ -156,7 +156,7 @@ def requested_isa() -> str | None:
 def _active_code() -> int | None:
     """The instance code the next kernel call runs, or None for the torch path (see `instance`)."""
     requested = _requested_code()
-    if os.environ.get(ENV_DISABLE, "") == "1" or not built():
+    if native.disabled() or not built():
         return None
     return _state["auto"] if requested is None else requested
 

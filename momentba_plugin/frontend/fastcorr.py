@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import os
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
@@ -63,7 +62,7 @@ def _active_code() -> int | None:
     MOMENTBA_FASTPATH_ISA names, else the widest the CPU runs (as `fastpath.supported_instances`
     says, SSE2 included); 0 in a portable build (no per-ISA instances)."""
     requested = fastpath.requested_isa()  # checks MOMENTBA_FASTPATH_ISA's value
-    if os.environ.get(fastpath.ENV_DISABLE, "") == "1" or _library() is None:
+    if native.disabled() or _library() is None:
         return None
     compiled = _state["compiled"]
     if compiled == 1:
