@@ -18,12 +18,15 @@ Per-image work (pyramid, network) is cached: `prepare(image)` returns a handle t
 `detect` accept in place of the array; plain arrays are also remembered in a small LRU keyed by
 id(image) (the cache keeps a reference, so the id cannot be reused while cached). A VO that passes
 the same array object for frame k as `cur_image` and then as `ref_image` processes it once. Do not
-modify an array in place after passing it (or pass a fresh `prepare` handle).
+modify an array in place after passing it (or pass a fresh `prepare` handle). `prepare` may run on
+another thread while this one tracks (the VO runner prepares the next frame ahead): the LRU is
+locked, the per-image work itself only reads the network.
 """
 from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from collections import OrderedDict
 from contextlib import contextmanager
@@ -197,6 +200,7 @@ class SimilarityTracker:
         self.detector_options = DetectorOptions(num_features=num_features, nms_radius=opt.nms_radius,
                                                 border=opt.border, rel_threshold=opt.rel_threshold)
         self._cache: OrderedDict = OrderedDict()
+        self._cache_lock = threading.Lock()  # prepare() may run on another thread (see the module docstring)
         #: seconds spent per stage by the last `track` call: prepare (pyramid + network or NCC patch
         #: norms of uncached images), coarse (coarse-level searches), correlation (final maps), covariance, fb (reverse
         #: check), finish (validity gates and output arrays)
@@ -210,16 +214,18 @@ class SimilarityTracker:
                 raise ConfigError(f"{name}: prepared by a {image.kind!r} tracker, this one is {self.kind!r}")
             return image
         key = id(image)
-        hit = self._cache.get(key)
-        if hit is not None and hit[0] is image:
-            self._cache.move_to_end(key)
-            return hit[1]
+        with self._cache_lock:
+            hit = self._cache.get(key)
+            if hit is not None and hit[0] is image:
+                self._cache.move_to_end(key)
+                return hit[1]
         grey = to_grey_float32(image, name)
         with _torch_threads(self.options.threads):
             prepared = PreparedImage(grey, self.backend.prepare(grey, self.options.levels), self.kind)
-        self._cache[key] = (image, prepared)
-        while len(self._cache) > self.options.cache_size:
-            self._cache.popitem(last=False)
+        with self._cache_lock:
+            self._cache[key] = (image, prepared)
+            while len(self._cache) > self.options.cache_size:
+                self._cache.popitem(last=False)
         return prepared
 
     # --- detection ------------------------------------------------------------------------------
@@ -393,17 +399,35 @@ def _mark_bad_input(result: TrackResult, bad: np.ndarray, eig_max: float) -> Non
     result.flags[bad] = int(CovFlag.INPUT)
 
 
-@contextmanager
-def _torch_threads(n: int):
-    """torch's intra-op thread count set to n inside the block, restored after (about 10 us)."""
-    before = torch.get_num_threads()
-    if before != n:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        if before != n:
-            torch.set_num_threads(before)
+class _TorchThreads:
+    """torch's intra-op thread count (process-wide) set to n while any thread is inside the block,
+    restored when the last one leaves (about 10 us). Blocks may overlap on several threads (the VO
+    runner prepares the next frame while this one is tracked); the first block's n holds until all
+    have left, so no block restores the count under another's feet."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._inside = 0
+        self._before = None
+
+    @contextmanager
+    def __call__(self, n: int):
+        with self._lock:
+            if self._inside == 0:
+                self._before = torch.get_num_threads()
+                if self._before != n:
+                    torch.set_num_threads(n)
+            self._inside += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._inside -= 1
+                if self._inside == 0 and torch.get_num_threads() != self._before:
+                    torch.set_num_threads(self._before)
+
+
+_torch_threads = _TorchThreads()
 
 
 #: grey-level std (image in [0, 1]) below which a reference patch counts as blank (untrackable)

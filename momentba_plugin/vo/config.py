@@ -44,6 +44,10 @@ class FrontendConfig:
     #: (`measurements.calibrated_covariance`): keys magnitude_exponent, anisotropy_exponent,
     #: reference_px2; keys left out take the kind's fitted value (CALIBRATION); all three 1: off
     calibration: dict = field(default_factory=dict)
+    #: frames the runner reads and prepares (grey, pyramid, network: `VisualOdometry.prepare`) on a
+    #: background thread ahead of the frame being processed (vo/frame_source.py); 0: each frame in
+    #: line. The output is the same for every value; only the time per frame changes
+    prepare_ahead: int = 1
 
     def calibration_parameters(self) -> tuple | None:
         """(magnitude_exponent, anisotropy_exponent, reference_px2) applied to this front-end's
@@ -260,8 +264,8 @@ def validate(cfg: VOConfig, source: str) -> None:
     for name, value in fractions.items():
         if not 0 <= value <= 1:
             raise ConfigError(f"{source}: {name} must be in [0, 1], got {value}")
-    counts = {"mapping.keyframe_min_frames": m.keyframe_min_frames, "mapping.keyframe_min_tracks": m.keyframe_min_tracks,
-              "mapping.keyframe_busy_frames": m.keyframe_busy_frames}
+    counts = {"frontend.prepare_ahead": fe.prepare_ahead, "mapping.keyframe_min_frames": m.keyframe_min_frames,
+              "mapping.keyframe_min_tracks": m.keyframe_min_tracks, "mapping.keyframe_busy_frames": m.keyframe_busy_frames}
     for name, value in counts.items():
         if value < 0:
             raise ConfigError(f"{source}: {name} must be >= 0, got {value}")

@@ -110,11 +110,14 @@ class _PendingBA:
 
 
 @dataclass
-class _Frame:
+class PreparedFrame:
+    """A frame after `VisualOdometry.prepare`: what `process` takes in place of the `Frame`."""
+
     index: int
     timestamp: float
     image: object          # what the tracker takes (a prepared handle when it has `prepare`)
     grey: np.ndarray       # uint8 (H, W)
+    prepare_s: float = 0.0  # seconds `prepare` took, on whichever thread ran it
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
@@ -157,7 +160,7 @@ class VisualOdometry:
         self._pending_poses: list = []
         self._pending_keyframes: list = []
         self._init: Optional[_InitState] = None
-        self._prev: Optional[_Frame] = None
+        self._prev: Optional[PreparedFrame] = None
         self._ref_image = None         # the image the live tracks are matched against
         self._T_last = None            # T_cw of the last tracked frame (index _last_index)
         self._T_before = None          # T_cw of the tracked frame before it (index _before_index)
@@ -220,14 +223,21 @@ class VisualOdometry:
         return {"kind": self._worker.kind, "start_s": self._worker.started_s, "transfer_s": self._worker.transfer_s,
                 "jobs": self.counters["ba_jobs"]}
 
-    def process(self, frame) -> Optional[np.ndarray]:
-        """Process one `Frame` (timestamp, image, index); returns its T_wc (4, 4) when written in
-        this call, else None (see the module docstring)."""
+    def prepare(self, frame) -> PreparedFrame:
+        """The per-image work of one `Frame` (timestamp, image, index): grey conversion and the
+        tracker's `prepare` (pyramid, network). It reads no state of the odometry, so it may run on
+        another thread while `process` runs on this one (vo/frame_source.py reads ahead with it)."""
         t0 = time.perf_counter()
         grey = _grey(frame.image)
         image = self.tracker.prepare(grey) if hasattr(self.tracker, "prepare") else grey
-        cur = _Frame(int(frame.index), float(frame.timestamp), image, grey)
-        self.timings["prepare"] += time.perf_counter() - t0
+        return PreparedFrame(int(frame.index), float(frame.timestamp), image, grey, time.perf_counter() - t0)
+
+    def process(self, frame) -> Optional[np.ndarray]:
+        """Process one `Frame` (timestamp, image, index), or the `PreparedFrame` that `prepare`
+        made of it; returns its T_wc (4, 4) when written in this call, else None (see the module
+        docstring). The output is the same either way."""
+        cur = frame if isinstance(frame, PreparedFrame) else self.prepare(frame)
+        self.timings["prepare"] += cur.prepare_s
         n_before = len(self.frame_indices)
         if self.state == INITIALISING:
             self._initialise(cur)
@@ -300,7 +310,7 @@ class VisualOdometry:
         idx, has_point = self.map.points.index(self.tracks.point_id)
         return idx, has_point & (self.tracks.point_id >= 0)
 
-    def _track_live(self, cur: _Frame, T_pred, T_last, median_depth: float):
+    def _track_live(self, cur: PreparedFrame, T_pred, T_last, median_depth: float):
         """Tracker step for all live tracks (search centres from the predicted pose); returns the
         TrackedFrame, and the map-point lookups (idx, has_point)."""
         tr = self.tracks
@@ -321,7 +331,7 @@ class VisualOdometry:
         return tf, idx, has_point
 
     # ------------------------------------------------------------------------------ initialisation
-    def _start_init(self, ref: _Frame, anchor: Anchor) -> None:
+    def _start_init(self, ref: PreparedFrame, anchor: Anchor) -> None:
         """Make `ref` the reference frame of a new initialisation (its features become the tracks)."""
         self.tracks.clear()
         self._ref_image = ref.image
@@ -360,7 +370,7 @@ class VisualOdometry:
         kind = "last-tracked" if index == self._last_index else "extrapolated"
         return Anchor(se3_inverse(self._predict(index)), speed, kind)
 
-    def _initialise(self, cur: _Frame) -> None:
+    def _initialise(self, cur: PreparedFrame) -> None:
         cfg = self.config.initializer
         st = self._init
         if st is None or len(self.tracks) == 0:
@@ -405,7 +415,7 @@ class VisualOdometry:
         log.info("frame %d: map initialised from frame %d (%s, R_H %.2f, parallax %.1f deg, %d points)",
                  cur.index, st.frame_index, result.model, result.ratio_h, result.parallax_deg, len(self.map.points))
 
-    def _build_map(self, cur: _Frame, result, rows) -> bool:
+    def _build_map(self, cur: PreparedFrame, result, rows) -> bool:
         """Two keyframes and the triangulated points from an accepted initialisation; initial BA,
         scale (median depth 1), anchoring in the output world, poses of the frames in between."""
         st, cfg_m = self._init, self.config.mapping
@@ -461,7 +471,7 @@ class VisualOdometry:
         self._init = None
         return True
 
-    def _to_world(self, m: Map, st: _InitState, cur: _Frame, depth_scale: float) -> None:
+    def _to_world(self, m: Map, st: _InitState, cur: PreparedFrame, depth_scale: float) -> None:
         """Scale the new map (median depth 1, or the anchor's speed) and move it to the anchor pose."""
         kf0, kf1 = m.keyframe_list()[:2]
         s = depth_scale
@@ -501,7 +511,7 @@ class VisualOdometry:
         self._emit(kf1.frame_index, kf1.timestamp, kf1.T_cw)
         self._set_last(kf1.frame_index, kf1.T_cw)
 
-    def _rebase(self, cur: _Frame) -> None:
+    def _rebase(self, cur: PreparedFrame) -> None:
         """The new keyframe `cur` becomes the reference image; new features fill the free space."""
         self._ref_image = cur.image
         self.tracks.rebase()
@@ -532,7 +542,7 @@ class VisualOdometry:
         z = z[z > 0]
         return float(np.median(z)) if len(z) else 1.0
 
-    def _track(self, cur: _Frame) -> None:
+    def _track(self, cur: PreparedFrame) -> None:
         cfg_t = self.config.tracking
         T_last = self._T_last
         T_pred = self._predict(cur.index)
@@ -593,13 +603,13 @@ class VisualOdometry:
         return lm.need_keyframe(cfg_m, self._since_kf, n_mapped, n_ref, len(tr), baseline,
                                 mapping_busy=self._since_kf <= cfg_m.keyframe_busy_frames)
 
-    def _emit_unless_pending(self, cur: _Frame) -> None:
+    def _emit_unless_pending(self, cur: PreparedFrame) -> None:
         """Write `cur`'s row with the last tracked pose, unless its keyframe BA is pending (then the
         row is written when the BA is applied)."""
         if self._pending is None or self._pending.index != cur.index:
             self._emit(cur.index, cur.timestamp, self._T_last)
 
-    def _keyframe(self, cur: _Frame) -> None:
+    def _keyframe(self, cur: PreparedFrame) -> None:
         """Insert a keyframe at the current frame and run local mapping (the BA synchronously, or
         handed to the worker with ``mapping.pipelined_ba``)."""
         cfg_m, tr, m = self.config.mapping, self.tracks, self.map
@@ -682,7 +692,7 @@ class VisualOdometry:
         self._emit(p.index, p.timestamp, kf.T_cw)
         self._T_last = kf.T_cw
 
-    def _lost(self, cur: _Frame, reason: str) -> None:
+    def _lost(self, cur: PreparedFrame, reason: str) -> None:
         """Tracking failed at `cur`: keep the map, start the initialisation of a possible new one
         from the last tracked frame, and try to relocalise from this frame on (with
         ``relocalisation.max_lost_frames`` 0: retire the map and initialise at once)."""
@@ -699,7 +709,7 @@ class VisualOdometry:
             self._start_init(self._prev, self._anchor_at(self._last_index))
         self._relocalise(cur)
 
-    def _relocalise(self, cur: _Frame) -> None:
+    def _relocalise(self, cur: PreparedFrame) -> None:
         """One lost frame: relocalise it in the map and resume tracking; else count the failure and
         run the new map's initialisation step (which builds it once ``max_lost_frames`` failed)."""
         if self._pending is not None:  # the BA of the last keyframe before the loss
@@ -731,7 +741,7 @@ class VisualOdometry:
         self._mapped_at_kf = int(tr.mapped.sum())
         self._emit_unless_pending(cur)
 
-    def _give_up_map(self, cur: _Frame) -> None:
+    def _give_up_map(self, cur: PreparedFrame) -> None:
         """The lost map leaves (a new one was initialised at `cur`): its keyframes are retired."""
         log.info("frame %d: not relocalised in %d frames; a new map replaces the lost one", cur.index,
                  self._failed_relocalisations)
@@ -739,7 +749,7 @@ class VisualOdometry:
         self._retire(self.map.keyframe_list())
         self._relocaliser.forget()
 
-    def _new_map(self, cur: _Frame) -> None:
+    def _new_map(self, cur: PreparedFrame) -> None:
         """Retire the map and initialise anew: from the last tracked frame when it is the previous
         one (then `cur` is the first frame tracked against it), else from `cur`."""
         self.counters["new_maps"] += 1

@@ -8,8 +8,11 @@ Writes into ``out``:
 - ``run.json``: settings, versions, per-stage timings, frames tracked / lost (``lost_frame_indices``:
   processed frames without a pose), frames relocalised after a loss (``relocalised_frame_indices``;
   ``counters`` has ``losses``, ``relocalisations``, ``relocalisation_attempts``, ``new_maps``),
-  ``frame_indices`` (the sequence index of each trajectory row), ``frames_total``, covariance statistics, the pipelined
-  BA's worker (``mapping_worker``: start-up and transfer seconds; null when off); rewritten every
+  ``frame_indices`` (the sequence index of each trajectory row), ``frames_total``, timings (``load``:
+  reading the frames, on the background thread when ``frontend.prepare_ahead`` >= 1, vo/frame_source.py;
+  ``process``: the main thread's seconds, waiting for a frame read ahead included, so ``fps`` =
+  frames / process; the stage ``prepare``: the per-image work, wherever it ran), covariance
+  statistics, the pipelined BA's worker (``mapping_worker``: start-up and transfer seconds; null when off); rewritten every
   ``config.output.json_every`` frames and at the end (atomically: a reader never sees half a file).
 
 SIGTERM and Ctrl-C stop the loop after the current frame; the outputs are then completed as at a
@@ -30,9 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-from momentba_plugin.errors import ConfigError, DatasetError
+from momentba_plugin.errors import ConfigError
 from momentba_plugin.io.trajectory import TrajectoryWriter
 from momentba_plugin.vo.config import VOConfig
+from momentba_plugin.vo.frame_source import FrameSource
 from momentba_plugin.vo.odometry import VisualOdometry
 
 log = logging.getLogger(__name__)
@@ -187,23 +191,22 @@ class Runner:
                     kfs.write(ts, T)
                     kf_count += 1
 
+            frames = FrameSource(self.sequence, self.frames_total, vo.prepare, self.config.frontend.prepare_ahead)
             try:
-                for i in tqdm(range(self.frames_total), disable=not show, unit="frame", desc="momentba run"):
+                for item in tqdm(frames, total=self.frames_total, disable=not show, unit="frame",
+                                 desc="momentba run"):
                     if stop.requested:
-                        break
-                    t0 = time.perf_counter()
-                    try:
-                        frame = self.sequence[i]
-                    except (DatasetError, OSError, ValueError) as exc:
-                        log.warning("frame %d: unreadable, skipped (%s)", i, exc)
+                        break  # a frame read ahead is dropped unprocessed
+                    i = item.index
+                    self.timings["load"] += item.load_s
+                    if item.error is not None:
+                        log.warning("frame %d: unreadable, skipped (%s)", i, item.error)
                         self.skipped.append(i)
                         self.processed_until = i
                         continue
-                    t1 = time.perf_counter()
-                    vo.process(frame)
-                    t2 = time.perf_counter()
-                    self.timings["load"] += t1 - t0
-                    self.timings["process"] += t2 - t1
+                    t0 = time.perf_counter()
+                    vo.process(item.frame)
+                    self.timings["process"] += item.wait_s + time.perf_counter() - t0
                     self.processed += 1
                     self.processed_until = i
                     flush()
@@ -217,6 +220,7 @@ class Runner:
                 self.status = "interrupted"
                 log.warning("interrupted: stopping after frame %d", self.processed_until)
             finally:
+                frames.close()  # no frame is prepared behind vo.finish()
                 try:
                     vo.finish()  # applies a pipelined BA still pending, stops its worker
                 except BaseException:

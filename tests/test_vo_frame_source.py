@@ -1,0 +1,113 @@
+"""FrameSource (vo/frame_source.py): frames in order, read and prepared ahead on one background
+thread, unreadable frames passed on, errors re-raised, the thread stopped on close; and a VO run
+gives the same output with the frames prepared ahead as in line."""
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from momentba_plugin.errors import ConfigError, DatasetError
+from momentba_plugin.io.trajectory import read_trajectory
+from momentba_plugin.vo import config_from_dict
+from momentba_plugin.vo.frame_source import FrameSource
+from momentba_plugin.vo.runner import run_sequence
+
+
+class _Sequence:
+    """Frame i is the int i; `bad` indices raise DatasetError; `reads` records (index, thread)."""
+
+    def __init__(self, n, bad=()):
+        self.n, self.bad, self.reads = n, set(bad), []
+
+    def __getitem__(self, i):
+        self.reads.append((i, threading.current_thread().name))
+        if i in self.bad:
+            raise DatasetError(f"frame {i}: unreadable (test)")
+        return i
+
+
+def test_frames_come_in_order_prepared_ahead_on_another_thread():
+    seq = _Sequence(12, bad=[4])
+    prepared_on = []
+
+    def prepare(frame):
+        prepared_on.append(threading.current_thread().name)
+        return ("prepared", frame)
+
+    with FrameSource(seq, 12, prepare, ahead=2) as frames:
+        items = list(frames)
+    assert [it.index for it in items] == list(range(12))
+    assert [it.frame for it in items if it.index != 4] == [("prepared", i) for i in range(12) if i != 4]
+    assert items[4].frame is None and isinstance(items[4].error, DatasetError)
+    assert all(it.error is None for it in items if it.index != 4)
+    main = threading.current_thread().name
+    assert prepared_on and all(name != main for name in prepared_on)
+    assert all(name != main for _, name in seq.reads)
+
+
+def test_in_line_frames_are_the_sequence_frames_read_on_the_calling_thread():
+    seq = _Sequence(5, bad=[2])
+    with FrameSource(seq, 5, lambda f: pytest.fail("in line, process() prepares"), ahead=0) as frames:
+        items = list(frames)
+    assert [it.frame for it in items] == [0, 1, None, 3, 4] and isinstance(items[2].error, DatasetError)
+    assert {name for _, name in seq.reads} == {threading.current_thread().name}
+    assert all(it.wait_s == 0 for it in items)
+
+
+def test_reading_stays_at_most_ahead_frames_in_front():
+    seq = _Sequence(20)
+    with FrameSource(seq, 20, lambda f: f, ahead=3) as frames:
+        for item in frames:
+            time.sleep(0.002)  # the reader runs ahead while the caller "processes"
+            assert max(i for i, _ in seq.reads) <= item.index + 3
+
+
+def test_an_error_of_prepare_is_raised_at_its_frame_and_close_stops_the_reader():
+    seq = _Sequence(50)
+
+    def prepare(frame):
+        if frame == 3:
+            raise RuntimeError("prepare failed (test)")
+        return frame
+
+    got = []
+    frames = FrameSource(seq, 50, prepare, ahead=2)
+    with pytest.raises(RuntimeError, match="prepare failed"):
+        with frames:
+            for item in frames:
+                got.append(item.index)
+    assert got == [0, 1, 2]
+    n = len(seq.reads)
+    time.sleep(0.05)
+    assert len(seq.reads) == n <= 6  # nothing read after close; at most `ahead` beyond the error
+
+
+@pytest.mark.parametrize("ahead", [-1, 1.5, True])
+def test_a_bad_ahead_is_refused(ahead):
+    with pytest.raises(ConfigError, match="prepare_ahead"):
+        FrameSource(_Sequence(3), 3, lambda f: f, ahead=ahead)
+    if isinstance(ahead, int) and not isinstance(ahead, bool):
+        with pytest.raises(ConfigError, match="frontend.prepare_ahead"):
+            config_from_dict({"frontend": {"prepare_ahead": ahead}})
+
+
+@pytest.mark.parametrize("kind", ["ncc", "learned"])
+def test_the_run_is_the_same_prepared_ahead_and_in_line(tmp_path, kind):
+    """The whole VO on a rendered sequence: the trajectory, keyframes and counters do not depend on
+    where the frames were prepared (the learned network runs on the background thread)."""
+    from momentba_plugin.io import load_sequence
+
+    outputs = {}
+    for ahead in (0, 1, 3):
+        cfg = config_from_dict({"frontend": {"kind": kind, "num_features": 300, "prepare_ahead": ahead}})
+        summary = run_sequence(load_sequence("synthetic:room:25:0"), tmp_path / str(ahead), cfg, quiet=True)
+        outputs[ahead] = (read_trajectory(tmp_path / str(ahead) / "trajectory.txt"), summary)
+    (t0, T0), s0 = outputs[0]
+    assert s0["frames_tracked"] >= 15
+    for ahead in (1, 3):
+        (t, T), s = outputs[ahead]
+        np.testing.assert_array_equal(t, t0)
+        np.testing.assert_array_equal(T, T0)
+        assert s["counters"] == s0["counters"] and s["keyframes"] == s0["keyframes"]
+        assert s["timings_ms_per_frame"]["prepare"] > 0
