@@ -399,35 +399,20 @@ def _mark_bad_input(result: TrackResult, bad: np.ndarray, eig_max: float) -> Non
     result.flags[bad] = int(CovFlag.INPUT)
 
 
-class _TorchThreads:
-    """torch's intra-op thread count (process-wide) set to n while any thread is inside the block,
-    restored when the last one leaves (about 10 us). Blocks may overlap on several threads (the VO
-    runner prepares the next frame while this one is tracked); the first block's n holds until all
-    have left, so no block restores the count under another's feet."""
-
-    def __init__(self):
-        self._lock = threading.Lock()
-        self._inside = 0
-        self._before = None
-
-    @contextmanager
-    def __call__(self, n: int):
-        with self._lock:
-            if self._inside == 0:
-                self._before = torch.get_num_threads()
-                if self._before != n:
-                    torch.set_num_threads(n)
-            self._inside += 1
-        try:
-            yield
-        finally:
-            with self._lock:
-                self._inside -= 1
-                if self._inside == 0 and torch.get_num_threads() != self._before:
-                    torch.set_num_threads(self._before)
-
-
-_torch_threads = _TorchThreads()
+@contextmanager
+def _torch_threads(n: int):
+    """torch's intra-op thread count set to n inside the block, restored after (about 10 us). The
+    count is the calling thread's own (OpenMP's per-thread setting; a new thread starts from the
+    last count set anywhere), so blocks on several threads at once do not disturb each other (the
+    VO runner prepares frames on background threads while the main one tracks)."""
+    before = torch.get_num_threads()
+    if before != n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if before != n:
+            torch.set_num_threads(before)
 
 
 #: grey-level std (image in [0, 1]) below which a reference patch counts as blank (untrackable)

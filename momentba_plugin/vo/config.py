@@ -44,9 +44,9 @@ class FrontendConfig:
     #: (`measurements.calibrated_covariance`): keys magnitude_exponent, anisotropy_exponent,
     #: reference_px2; keys left out take the kind's fitted value (CALIBRATION); all three 1: off
     calibration: dict = field(default_factory=dict)
-    #: frames the runner reads and prepares (grey, pyramid, network: `VisualOdometry.prepare`) on a
-    #: background thread ahead of the frame being processed (vo/frame_source.py); 0: each frame in
-    #: line. The output is the same for every value; only the time per frame changes
+    #: frames the runner reads and prepares (grey, pyramid, network: `VisualOdometry.prepare`) ahead
+    #: of the frame being processed, each on a background thread of its own (vo/frame_source.py);
+    #: 0: each frame in line. The output is the same for every value; only the time per frame changes
     prepare_ahead: int = 1
 
     def calibration_parameters(self) -> tuple | None:

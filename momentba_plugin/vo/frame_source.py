@@ -5,17 +5,19 @@
             if item.error is None:
                 vo.process(item.frame)   # a PreparedFrame (ahead) or the Frame (in line)
 
-With ``ahead`` >= 1 one background thread reads frame i+1 .. i+ahead from the sequence and runs
-`prepare` on it (`VisualOdometry.prepare`: grey conversion, pyramid, the learned network) while the
-caller processes frame i. The network and OpenCV's image reading release the GIL, so on two cores
-the per-image work leaves the main thread's path. ``ahead`` = 0 reads and prepares each frame in
+With ``ahead`` >= 1, frames i+1 .. i+ahead are read from the sequence and passed through `prepare`
+(`VisualOdometry.prepare`: grey conversion, pyramid, the learned network) on ``ahead`` background
+threads, one frame each, while the caller processes frame i. The network and OpenCV's image reading
+release the GIL, so on two cores the per-image work leaves the main thread's path: with one thread
+it is off the path while it takes less time than the rest of a frame; with two, two frames'
+networks share the core the main thread leaves idle (docs/vo.md "Speed"). ``ahead`` = 0 reads and prepares each frame in
 line, when it is asked for. Either way the frames and what `prepare` made of them are the same,
 so a run's output does not depend on ``ahead`` (tests/test_vo_frame_source.py).
 
 A frame that cannot be read (DatasetError, OSError, ValueError from the sequence) comes as a
 ReadFrame with ``error`` set and the frames after it still come. Other exceptions, raised by the
 reading or by `prepare`, are re-raised in the caller's thread at that frame. Leaving the block
-(normally, on an exception or on Ctrl-C) cancels the frames not started and waits for the one
+(normally, on an exception or on Ctrl-C) cancels the frames not started and waits for those
 being prepared, so no thread touches the tracker afterwards.
 """
 from __future__ import annotations
@@ -48,14 +50,14 @@ class ReadFrame:
 
 class FrameSource:
     """Frames 0 .. count-1 of `sequence` (a `__getitem__` by index), each passed through `prepare`,
-    with up to `ahead` of them read and prepared ahead on one background thread (see the module
-    docstring). Use it as a context manager, which stops the thread."""
+    with up to `ahead` of them read and prepared ahead on `ahead` background threads (see the
+    module docstring). Use it as a context manager, which stops the threads."""
 
     def __init__(self, sequence, count: int, prepare: Callable, ahead: int = 1):
         if isinstance(ahead, bool) or not isinstance(ahead, int) or ahead < 0:
             raise ConfigError(f"frontend.prepare_ahead: expected an integer >= 0, got {ahead!r}")
         self.sequence, self.count, self.prepare, self.ahead = sequence, int(count), prepare, ahead
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="momentba-prepare") if ahead else None
+        self._pool = ThreadPoolExecutor(ahead, thread_name_prefix="momentba-prepare") if ahead else None
         self._queued: deque = deque()  # futures of the frames read ahead, in index order
         self._next = 0                 # the next index to queue
 
@@ -88,7 +90,7 @@ class FrameSource:
             yield item
 
     def close(self) -> None:
-        """Cancel the frames not started and wait for the one being read (idempotent)."""
+        """Cancel the frames not started and wait for those being read (idempotent)."""
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._queued.clear()

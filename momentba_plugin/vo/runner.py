@@ -10,8 +10,9 @@ Writes into ``out``:
   ``counters`` has ``losses``, ``relocalisations``, ``relocalisation_attempts``, ``new_maps``),
   ``frame_indices`` (the sequence index of each trajectory row), ``frames_total``, timings (``load``:
   reading the frames, on the background thread when ``frontend.prepare_ahead`` >= 1, vo/frame_source.py;
-  ``process``: the main thread's seconds, waiting for a frame read ahead included, so ``fps`` =
-  frames / process; the stage ``prepare``: the per-image work, wherever it ran), covariance
+  ``process``: the main thread's seconds, ``prepare_wait`` (its wait for a frame read ahead)
+  included, so ``fps`` = frames / process; the stage ``prepare``: the per-image work, wherever it
+  ran), covariance
   statistics, the pipelined BA's worker (``mapping_worker``: start-up and transfer seconds; null when off); rewritten every
   ``config.output.json_every`` frames and at the end (atomically: a reader never sees half a file).
 
@@ -124,7 +125,7 @@ class Runner:
         self.tracker = tracker
         self.skipped: list = []
         self.processed = 0
-        self.timings = {"load": 0.0, "process": 0.0}
+        self.timings = {"load": 0.0, "process": 0.0, "prepare_wait": 0.0}
         self.status = "running"
         self.wall_s = 0.0
 
@@ -157,11 +158,9 @@ class Runner:
             "keyframes": keyframes_written,
             "maps": vo.maps,
             "counters": dict(vo.counters),
-            "timings_s": {"total_wall": round(self.wall_s, 4), "load": round(self.timings["load"], 4),
-                          "process": round(self.timings["process"], 4), "stages": stage},
-            "timings_ms_per_frame": {k: round(1000 * v / n, 3) for k, v in
-                                     {"load": self.timings["load"], "process": self.timings["process"],
-                                      **vo.timings}.items()},
+            "timings_s": {"total_wall": round(self.wall_s, 4),
+                          **{k: round(v, 4) for k, v in self.timings.items()}, "stages": stage},
+            "timings_ms_per_frame": {k: round(1000 * v / n, 3) for k, v in {**self.timings, **vo.timings}.items()},
             "fps": fps,
             "fps_with_loading": wall_fps,
             "real_time_factor": wall_fps / rate if np.isfinite(rate) else None,
@@ -207,6 +206,7 @@ class Runner:
                     t0 = time.perf_counter()
                     vo.process(item.frame)
                     self.timings["process"] += item.wait_s + time.perf_counter() - t0
+                    self.timings["prepare_wait"] += item.wait_s
                     self.processed += 1
                     self.processed_until = i
                     flush()
