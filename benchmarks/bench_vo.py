@@ -12,8 +12,9 @@ The load average is printed before and after. Several ``--config`` files (``defa
 settings) are compared side by side: their runs alternate (config A, B, A, B, ...), one row each.
 With ``mapping.pipelined_ba`` the local BA runs in a worker: its column is then the worker's time
 (off the main thread's path) and ``ba_wait`` the main thread's wait for it. With
-``frontend.prepare_ahead`` >= 1 (the default) ``prepare`` (grey, pyramid, network) runs on background
-threads, off the main thread's path, and ``prepare_wait`` is the main thread's wait for it. Old vs new code: run this script twice, with
+frames prepared ahead (``frontend.prepare_ahead``; by default the learned network's) ``prepare``
+(grey, pyramid, network) runs on background threads, off the main thread's path, and
+``prepare_wait`` is the main thread's wait for it. Old vs new code: run this script twice, with
 PYTHONPATH pointing at a `git worktree` of the old revision, one run right after the other (or
 alternate them), and compare rows of the same load.
 
@@ -39,13 +40,13 @@ TARTANAIR = DATA / "tartanair_hospital_P000"
 CONFIGS = Path(__file__).resolve().parents[1] / "eval" / "configs"
 #: (sequence, front-end, target fps, what the target is, configs run side by side): the first config
 #: of each row group is the default (synchronous local BA, keyframe_reference "last", one frame
-#: prepared ahead), the others the previous default (frames prepared in line), the pipelined BA and the
-#: keyframe policy's configs (docs/vo.md "Keyframes")
+#: prepared ahead with learned), the others the previous default (frames prepared in line; learned
+#: groups), the pipelined BA and the keyframe policy's configs (docs/vo.md "Keyframes")
 _DEFAULT, _PIPELINED = "default", str(CONFIGS / "pipelined.yaml")
 _COVISIBLE, _BUSY = str(CONFIGS / "keyframe_covisible.yaml"), str(CONFIGS / "keyframe_busy_pipelined.yaml")
-_IN_LINE = str(CONFIGS / "prepare_in_line.yaml")  # the default before frames were prepared ahead
+_IN_LINE = str(CONFIGS / "prepare_in_line.yaml")  # learned's default before frames were prepared ahead
 TARGETS = [
-    (str(TARTANAIR), "ncc", 20.0, "synchronous", [_DEFAULT, _IN_LINE, _COVISIBLE]),
+    (str(TARTANAIR), "ncc", 20.0, "synchronous", [_DEFAULT, _COVISIBLE]),
     (str(TARTANAIR), "ncc", 30.0, "pipelined", [_PIPELINED, _BUSY]),
     (str(TARTANAIR), "learned", 20.0, "pipelined allowed", [_DEFAULT, _IN_LINE, _PIPELINED, _BUSY]),
     (str(DATA / "kitti_odometry"), "learned", 15.0, "pipelined allowed", [_DEFAULT, _IN_LINE, _PIPELINED, _BUSY]),

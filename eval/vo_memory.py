@@ -10,6 +10,10 @@ columns: RSS that a trim gives back was freed but kept by the allocator, not hel
         the geometric oracle world (no images, so only the host's own state grows), heap on
     python eval/vo_memory.py --sequence synthetic:room:5000:0 --frontend ncc [--features 300]
         a rendered sequence with a real tracker; rendering and image loading are not timed
+    python eval/vo_memory.py --sequence ... --prepare-ahead 1
+        frames rendered and prepared ahead on background threads, as the runner does
+        (vo/frame_source.py, frontend.prepare_ahead); the time per frame is then the main thread's,
+        its wait for the next frame (rendering included) counted
 
 Each frame's pose and keyframes are taken from the host as the runner does (`pop_poses`,
 `pop_keyframes`), so the host holds no output of its own.
@@ -25,6 +29,7 @@ import numpy as np
 
 from momentba_plugin.frontend.memory import release_freed_memory
 from momentba_plugin.vo import VisualOdometry, config_from_dict
+from momentba_plugin.vo.frame_source import FrameSource
 
 
 def rss_mib() -> float:
@@ -60,6 +65,8 @@ def main(argv=None) -> int:
                     help="the tracker with --sequence")
     ap.add_argument("--features", type=int, default=300)
     ap.add_argument("--heap", action="store_true", help="trace the Python heap (default on for the oracle world)")
+    ap.add_argument("--prepare-ahead", type=int, default=0,
+                    help="frames rendered and prepared ahead on as many threads (0: in line, not timed)")
     ap.add_argument("--malloc-trim", action="store_true",
                     help="glibc malloc_trim(0) before each RSS reading (the RSS before it as a column too)")
     args = ap.parse_args(argv)
@@ -74,26 +81,30 @@ def main(argv=None) -> int:
           + " RSS MiB | ms/frame median | ms/frame p95 |" + (" heap MiB (tracemalloc) |" if heap else ""))
     print("| --- " * (8 + heap + 2 * trim) + "|")
     times = []
-    for i in range(min(args.frames, len(seq))):
-        frame = seq[i]
-        t0 = time.perf_counter()
-        vo.process(frame)
-        times.append(time.perf_counter() - t0)
-        vo.pop_poses()
-        vo.pop_keyframes()
-        if len(times) == args.every or i + 1 == min(args.frames, len(seq)):
-            ms = 1000.0 * np.array(times)
-            row = (f"| {i + 1} | {len(vo.frame_indices)} | {len(vo.map.keyframes)} | {len(vo.map.points)} | "
-                   f"{vo.map.nbytes() / 2**20:.2f} |")
-            if trim:
-                before, t_trim = rss_mib(), time.perf_counter()
-                release_freed_memory()
-                row += f" {before:.0f} | {1000.0 * (time.perf_counter() - t_trim):.1f} |"
-            row += f" {rss_mib():.0f} | {np.median(ms):.1f} | {np.percentile(ms, 95):.1f} |"
-            if heap:
-                row += f" {tracemalloc.get_traced_memory()[0] / 2**20:.1f} |"
-            print(row, flush=True)
-            times = []
+    count = min(args.frames, len(seq))
+    with FrameSource(seq, count, vo.prepare, args.prepare_ahead) as frames:
+        for item in frames:
+            i = item.index
+            if item.error is not None:
+                raise SystemExit(f"frame {i}: {item.error}")
+            t0 = time.perf_counter()
+            vo.process(item.frame)
+            times.append(item.wait_s + time.perf_counter() - t0)
+            vo.pop_poses()
+            vo.pop_keyframes()
+            if len(times) == args.every or i + 1 == count:
+                ms = 1000.0 * np.array(times)
+                row = (f"| {i + 1} | {len(vo.frame_indices)} | {len(vo.map.keyframes)} | {len(vo.map.points)} | "
+                       f"{vo.map.nbytes() / 2**20:.2f} |")
+                if trim:
+                    before, t_trim = rss_mib(), time.perf_counter()
+                    release_freed_memory()
+                    row += f" {before:.0f} | {1000.0 * (time.perf_counter() - t_trim):.1f} |"
+                row += f" {rss_mib():.0f} | {np.median(ms):.1f} | {np.percentile(ms, 95):.1f} |"
+                if heap:
+                    row += f" {tracemalloc.get_traced_memory()[0] / 2**20:.1f} |"
+                print(row, flush=True)
+                times = []
     vo.finish()
     return 0
 

@@ -83,13 +83,22 @@ def test_an_error_of_prepare_is_raised_at_its_frame_and_close_stops_the_reader()
     assert len(seq.reads) == n <= 6  # nothing read after close; at most `ahead` beyond the error
 
 
-@pytest.mark.parametrize("ahead", [-1, 1.5, True])
+@pytest.mark.parametrize("ahead", [-1, 1.5, True, "2"])
 def test_a_bad_ahead_is_refused(ahead):
     with pytest.raises(ConfigError, match="prepare_ahead"):
         FrameSource(_Sequence(3), 3, lambda f: f, ahead=ahead)
-    if isinstance(ahead, int) and not isinstance(ahead, bool):
-        with pytest.raises(ConfigError, match="frontend.prepare_ahead"):
-            config_from_dict({"frontend": {"prepare_ahead": ahead}})
+    with pytest.raises(ConfigError, match="frontend.prepare_ahead"):
+        config_from_dict({"frontend": {"prepare_ahead": ahead}}, "test.yaml")
+
+
+def test_the_default_prepares_the_learned_network_ahead_and_the_others_in_line():
+    def ahead(kind, pipelined, value=None):
+        cfg = config_from_dict({"frontend": {"kind": kind, "prepare_ahead": value}})
+        return cfg.frontend.frames_ahead(pipelined)
+
+    assert (ahead("learned", False), ahead("learned", True)) == (1, 2)
+    assert {ahead(kind, p) for kind in ("ncc", "orb") for p in (False, True)} == {0}
+    assert ahead("ncc", True, 3) == 3 and ahead("learned", False, 0) == 0
 
 
 @pytest.mark.parametrize("kind", ["ncc", "learned"])

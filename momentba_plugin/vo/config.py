@@ -46,8 +46,18 @@ class FrontendConfig:
     calibration: dict = field(default_factory=dict)
     #: frames the runner reads and prepares (grey, pyramid, network: `VisualOdometry.prepare`) ahead
     #: of the frame being processed, each on a background thread of its own (vo/frame_source.py);
-    #: 0: each frame in line. The output is the same for every value; only the time per frame changes
-    prepare_ahead: int = 1
+    #: 0: each frame in line; None: `frames_ahead`'s choice. The output is the same for every
+    #: value; only the time per frame changes
+    prepare_ahead: int | None = None
+
+    def frames_ahead(self, pipelined_ba: bool) -> int:
+        """`prepare_ahead`, or where it is None the measured choice (docs/vo.md "Speed"): the learned
+        network ahead, one frame (two with the pipelined BA, whose main thread is shorter than the
+        network); the ncc pyramid in line, as a third busy thread beside the tracker and the BA
+        worker costs more than its 3 ms."""
+        if self.prepare_ahead is not None:
+            return self.prepare_ahead
+        return (2 if pipelined_ba else 1) if self.kind == "learned" else 0
 
     def calibration_parameters(self) -> tuple | None:
         """(magnitude_exponent, anisotropy_exponent, reference_px2) applied to this front-end's
@@ -264,7 +274,8 @@ def validate(cfg: VOConfig, source: str) -> None:
     for name, value in fractions.items():
         if not 0 <= value <= 1:
             raise ConfigError(f"{source}: {name} must be in [0, 1], got {value}")
-    counts = {"frontend.prepare_ahead": fe.prepare_ahead, "mapping.keyframe_min_frames": m.keyframe_min_frames,
+    counts = {"frontend.prepare_ahead": 0 if fe.prepare_ahead is None else fe.prepare_ahead,
+              "mapping.keyframe_min_frames": m.keyframe_min_frames,
               "mapping.keyframe_min_tracks": m.keyframe_min_tracks, "mapping.keyframe_busy_frames": m.keyframe_busy_frames}
     for name, value in counts.items():
         if value < 0:
@@ -321,6 +332,10 @@ def _coerce(value, default, key: str, source: str):
     elif isinstance(default, dict):
         if isinstance(value, dict):
             return dict(value)
+    elif default is None:  # an optional count (frontend.prepare_ahead): null or an integer
+        if value is None or (isinstance(value, int) and not isinstance(value, bool)):
+            return value
+        raise ConfigError(f"{source}: key '{key}' expects an integer or null, got {value!r}")
     raise ConfigError(f"{source}: key '{key}' expects a {type(default).__name__}, got {value!r}")
 
 

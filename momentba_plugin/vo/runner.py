@@ -9,7 +9,8 @@ Writes into ``out``:
   processed frames without a pose), frames relocalised after a loss (``relocalised_frame_indices``;
   ``counters`` has ``losses``, ``relocalisations``, ``relocalisation_attempts``, ``new_maps``),
   ``frame_indices`` (the sequence index of each trajectory row), ``frames_total``, timings (``load``:
-  reading the frames, on the background thread when ``frontend.prepare_ahead`` >= 1, vo/frame_source.py;
+  reading the frames, on background threads when frames are prepared ahead (vo/frame_source.py,
+  ``frontend.prepare_ahead``);
   ``process``: the main thread's seconds, ``prepare_wait`` (its wait for a frame read ahead)
   included, so ``fps`` = frames / process; the stage ``prepare``: the per-image work, wherever it
   ran), covariance
@@ -190,7 +191,8 @@ class Runner:
                     kfs.write(ts, T)
                     kf_count += 1
 
-            frames = FrameSource(self.sequence, self.frames_total, vo.prepare, self.config.frontend.prepare_ahead)
+            ahead = self.config.frontend.frames_ahead(self.config.mapping.pipelined_ba)
+            frames = FrameSource(self.sequence, self.frames_total, vo.prepare, ahead)
             try:
                 for item in tqdm(frames, total=self.frames_total, disable=not show, unit="frame",
                                  desc="momentba run"):
