@@ -12,7 +12,9 @@
  *   mba_reduce: ReducedSystem's reduction: the 3x3 point factors M (the inverse Cholesky factor,
  *     closed form, as cholesky3_inverse; or given), G^T = M Hcp^T per cross observation and
  *     S = Hcc - sum_p G_p G_p^T, accumulated per point over the pairs of its observations;
- *   mba_reduce_rhs / mba_back_substitute: the two sparse products of ReducedSystem.solve.
+ *   mba_reduce_rhs / mba_back_substitute: the two sparse products of ReducedSystem.solve;
+ *   mba_pose_lm: the LM iterations of one pose against fixed points (pose_only._lm), with its
+ *     linearisation, 6x6 solve (LU with partial pivoting, as numpy.linalg.solve) and se3_exp.
  * The numpy code is the reference and the fallback; tests compare the two.
  *
  * Layouts (all C-contiguous): Hcc (F, 6, 6);
@@ -23,7 +25,7 @@
 #include <stdint.h>
 #include <string.h>
 
-#define MBA_ABI 2
+#define MBA_ABI 3
 #define PIVOT_RTOL 1e-12 /* schur.PIVOT_RTOL */
 /* an AVX2 instance of the reduction beside the baseline one, picked by the loader: wider vectors of
  * the same IEEE operations in the same order (no FMA, no reassociation), so the same numbers */
@@ -341,4 +343,174 @@ int mba_back_substitute(int64_t F, int64_t P, int64_t B, const int64_t *bc, cons
         }
     }
     return 0;
+}
+
+/* Solve the 6x6 system A d = b by LU with partial pivoting (what numpy.linalg.solve's LAPACK dgesv
+ * does); A and b are overwritten. Returns 0, or -1 when a pivot is exactly zero (numpy's
+ * LinAlgError). */
+static int solve6(double A[36], double b[6], double d[6])
+{
+    int perm[6] = {0, 1, 2, 3, 4, 5};
+    for (int k = 0; k < 6; k++) {
+        int piv = k;
+        for (int i = k + 1; i < 6; i++)
+            if (fabs(A[6 * perm[i] + k]) > fabs(A[6 * perm[piv] + k]))
+                piv = i;
+        const int tmp = perm[k];
+        perm[k] = perm[piv];
+        perm[piv] = tmp;
+        const double *rk = A + 6 * perm[k];
+        if (rk[k] == 0.0)
+            return -1;
+        for (int i = k + 1; i < 6; i++) {
+            double *ri = A + 6 * perm[i];
+            const double f = ri[k] / rk[k];
+            ri[k] = f;
+            for (int j = k + 1; j < 6; j++)
+                ri[j] -= f * rk[j];
+        }
+    }
+    double y[6];
+    for (int i = 0; i < 6; i++) {
+        double v = b[perm[i]];
+        for (int j = 0; j < i; j++)
+            v -= A[6 * perm[i] + j] * y[j];
+        y[i] = v;
+    }
+    for (int i = 5; i >= 0; i--) {
+        double v = y[i];
+        for (int j = i + 1; j < 6; j++)
+            v -= A[6 * perm[i] + j] * d[j];
+        d[i] = v / A[6 * perm[i] + i];
+    }
+    return 0;
+}
+
+/* Horner's rule over the 5 Taylor coefficients c (powers of t2), as geometry.lie.series. */
+static double series5(const double *c, double t2)
+{
+    double out = c[4];
+    for (int k = 3; k >= 0; k--)
+        out = out * t2 + c[k];
+    return out;
+}
+
+/* out = se3_exp(xi) @ T (xi = (rho, phi), translation first; T, out row-major 4x4) with the
+ * formulas of geometry.lie.se3_exp: the Rodrigues coefficients A, B, C from `series` (3 x 5: lie's
+ * SERIES_A, SERIES_B, SERIES_C) below the angle `small`, R = I + A W + B W^2, t = (I + B W + C W^2) rho. */
+static void se3_exp_times(const double xi[6], const double *series, double small, const double T[16], double out[16])
+{
+    const double *rho = xi, *phi = xi + 3;
+    const double theta = sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]);
+    double A, B, C;
+    if (theta < small) {
+        const double t2 = theta * theta;
+        A = series5(series, t2);
+        B = series5(series + 5, t2);
+        C = series5(series + 10, t2);
+    } else {
+        const double h = sin(0.5 * theta) / (0.5 * theta);
+        A = sin(theta) / theta;
+        B = 0.5 * (h * h);
+        C = (theta - sin(theta)) / (theta * theta * theta);
+    }
+    const double W[3][3] = {{0.0, -phi[2], phi[1]}, {phi[2], 0.0, -phi[0]}, {-phi[1], phi[0], 0.0}};
+    double W2[3][3], E[16] = {0.0};
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            W2[i][j] = W[i][0] * W[0][j] + W[i][1] * W[1][j] + W[i][2] * W[2][j];
+    for (int i = 0; i < 3; i++) {
+        double t = 0.0;
+        for (int j = 0; j < 3; j++) {
+            const double id = i == j ? 1.0 : 0.0;
+            E[4 * i + j] = id + A * W[i][j] + B * W2[i][j];
+            t += (id + B * W[i][j] + C * W2[i][j]) * rho[j];
+        }
+        E[4 * i + 3] = t;
+    }
+    E[15] = 1.0;
+    for (int i = 0; i < 4; i++)
+        for (int j = 0; j < 4; j++)
+            out[4 * i + j] = E[4 * i] * T[j] + E[4 * i + 1] * T[4 + j] + E[4 * i + 2] * T[8 + j] + E[4 * i + 3] * T[12 + j];
+}
+
+/* One pose's normal equations H (6x6), g (6) at T (the observations as mba_linearize's with one free
+ * camera and fixed points), the Huber cost sum rho(|e|) (jacobians.huber_rho) and the least depth. */
+static int pose_system(int64_t O, const int64_t *cam, const int64_t *pt, const int64_t *fc, const int64_t *fp,
+                       const double *T, const double *Xw, const double *uv_t, const double *U_t, const double *K,
+                       double huber_k, double *s, double *depth, double H[36], double g[6], double *cost,
+                       double *min_depth)
+{
+    double none[9];
+    if (mba_linearize(O, 1, O, 1, 0, 0, cam, pt, fc, fp, T, Xw, uv_t, U_t, K, huber_k, 0, H, g, none, none, none, s,
+                      depth))
+        return -1;
+    double c = 0.0, m = INFINITY;
+    const int robust = isfinite(huber_k);
+    for (int64_t o = 0; o < O; o++) {
+        const double e = sqrt(s[o]);
+        c += (!robust || e <= huber_k) ? 0.5 * s[o] : huber_k * e - 0.5 * huber_k * huber_k;
+        if (depth[o] < m)
+            m = depth[o];
+    }
+    *cost = c;
+    *min_depth = m;
+    return 0;
+}
+
+/* At most `iters` LM iterations of pose_only._lm on the pose T (4x4 row-major T_cw, updated in place)
+ * against the O fixed world points Xw (O, 3) seen at uv_t (2, O) with whitening rows U_t (3, O)
+ * (cam, pt, fc, fp as mba_linearize's: camera 0 free, points fixed), Huber threshold huber_k (inf:
+ * plain least squares): damping lam D (D = the clipped diagonal of H), a step accepted when the cost
+ * falls and every depth stays above min_depth, lam / 3 after an accepted step and x 10 after a
+ * rejected or singular one (10 tries per iteration), stop on a relative decrease below 1e-10 or a
+ * step below 1e-12. `series` and `small`: se3_exp_times's. s and depth: scratch of O doubles each.
+ * Returns the iterations done, or -1 on an id out of range. */
+int mba_pose_lm(int64_t O, const int64_t *cam, const int64_t *pt, const int64_t *fc, const int64_t *fp,
+                const double *Xw, const double *uv_t, const double *U_t, const double *K, double huber_k, int64_t iters,
+                double min_depth, const double *series, double small, double *T, double *s, double *depth)
+{
+    double H[36], g[6], cost, mind;
+    if (pose_system(O, cam, pt, fc, fp, T, Xw, uv_t, U_t, K, huber_k, s, depth, H, g, &cost, &mind))
+        return -1;
+    double lam = 1e-5;
+    for (int64_t it = 1; it <= iters; it++) {
+        double D[6];
+        for (int i = 0; i < 6; i++)
+            D[i] = fmin(fmax(H[7 * i], 1e-6), 1e32);
+        int accepted = 0;
+        for (int attempt = 0; attempt < 10; attempt++) {
+            double A[36], b[6], d[6];
+            memcpy(A, H, sizeof A);
+            for (int i = 0; i < 6; i++) {
+                A[7 * i] = H[7 * i] + lam * D[i];
+                b[i] = -g[i];
+            }
+            if (solve6(A, b, d)) {
+                lam *= 10.0;
+                continue;
+            }
+            double Tn[16], Hn[36], gn[6], cost_n, mind_n;
+            se3_exp_times(d, series, small, T, Tn);
+            if (pose_system(O, cam, pt, fc, fp, Tn, Xw, uv_t, U_t, K, huber_k, s, depth, Hn, gn, &cost_n, &mind_n))
+                return -1;
+            if (mind_n > min_depth && cost_n < cost) {
+                memcpy(T, Tn, sizeof Tn);
+                memcpy(H, Hn, sizeof Hn);
+                memcpy(g, gn, sizeof gn);
+                lam = fmax(lam / 3.0, 1e-12);
+                const double rel = (cost - cost_n) / fmax(cost, 1e-300);
+                cost = cost_n;
+                const double dn = sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + d[3] * d[3] + d[4] * d[4] + d[5] * d[5]);
+                if (rel < 1e-10 || dn < 1e-12)
+                    return it;
+                accepted = 1;
+                break;
+            }
+            lam *= 10.0;
+        }
+        if (!accepted)
+            return it;
+    }
+    return iters;
 }

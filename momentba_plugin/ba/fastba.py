@@ -4,7 +4,8 @@
 `lm._State.linearize` (residuals, Jacobians, Huber weights, `schur.assemble_gauss_newton`),
 `lm._State.evaluate`'s residuals, `schur.ReducedSystem` and its `solve` compute with numpy
 (gathers, reductions, one dense product per chunk of points), in loops over observations and
-points. The numpy code stays the reference and the fallback: `available` says when the kernel runs (built,
+points; `pose_lm` runs the LM iterations of `pose_only._lm` (a pose against fixed points) whole, so
+a tracked frame's pose-only step makes four calls instead of a few hundred numpy ones. The numpy code stays the reference and the fallback: `available` says when the kernel runs (built,
 loadable, and MOMENTBA_NO_FASTPATH unset). One float64 build, no instruction-set instances (no
 MOMENTBA_FASTPATH_ISA): the same code runs on every x86-64 CPU. Results differ from numpy's by the
 order of the sums only (~1e-15 relative).
@@ -19,10 +20,13 @@ import numpy as np
 
 from momentba_plugin import native
 from momentba_plugin.errors import SolverError
+from momentba_plugin.geometry import lie
 
 _LIB_NAME = "_fastba"
 #: MBA_ABI of the _fastba.c this module was written for
-_ABI = 2
+_ABI = 3
+#: se3_exp's Taylor coefficients for mba_pose_lm (3, 5): geometry.lie's, the one source of them
+_SE3_SERIES = np.ascontiguousarray([lie.SERIES_A, lie.SERIES_B, lie.SERIES_C], np.float64)
 
 
 @functools.cache
@@ -36,7 +40,10 @@ def _library():
     lib.mba_squared_errors.argtypes = [i64] * 3 + [ptr] * 9
     lib.mba_reduce.argtypes = [i64, i64, i64, ptr, ptr, ptr, ptr, i64] + [ptr] * 8
     lib.mba_reduce_rhs.argtypes = lib.mba_back_substitute.argtypes = [i64, i64, i64] + [ptr] * 5
-    for fn in (lib.mba_linearize, lib.mba_squared_errors, lib.mba_reduce, lib.mba_reduce_rhs, lib.mba_back_substitute):
+    dbl = ctypes.c_double
+    lib.mba_pose_lm.argtypes = [i64] + [ptr] * 8 + [dbl, i64, dbl, ptr, dbl] + [ptr] * 3
+    for fn in (lib.mba_linearize, lib.mba_squared_errors, lib.mba_reduce, lib.mba_reduce_rhs, lib.mba_back_substitute,
+               lib.mba_pose_lm):
         fn.restype = ctypes.c_int
     return lib
 
@@ -137,3 +144,19 @@ def back_substitute(index: CrossIndex, Gt: np.ndarray, dc: np.ndarray, z: np.nda
     dc (6F,)."""
     dc = _f64(dc)
     _call("mba_back_substitute", dc.size // 6, len(z), index.n_cross, index.bc, index.bp, _ptr(Gt), _ptr(dc), _ptr(z))
+
+
+def pose_lm(obs: Observations, Xw: np.ndarray, T: np.ndarray, huber_k: float, iters: int, min_depth: float):
+    """(T (4, 4) T_cw, iterations done) of `pose_only._lm` from the pose T against the fixed world
+    points Xw (O, 3) of ``obs`` (one free camera, every point fixed; Huber threshold huber_k, inf:
+    plain least squares; a step is kept only with every depth above min_depth m). The same schedule
+    and arithmetic as the numpy loop, up to the order of the sums (LU with partial pivoting for
+    the 6x6 step, as numpy.linalg.solve)."""
+    T, Xw = np.array(T, np.float64, order="C"), _f64(Xw)
+    s, depth = np.empty(obs.n_obs), np.empty(obs.n_obs)
+    it = _library().mba_pose_lm(obs.n_obs, obs.cam, obs.pt, obs.fc, obs.fp, _ptr(Xw), obs.uv, obs.U, obs.K,
+                                float(huber_k), int(iters), float(min_depth), _ptr(_SE3_SERIES),
+                                float(lie.SMALL_ANGLE_FLOAT64), _ptr(T), _ptr(s), _ptr(depth))
+    if it < 0:
+        raise SolverError("BA fast path: mba_pose_lm found an observation id out of range (inconsistent structure)")
+    return T, int(it)

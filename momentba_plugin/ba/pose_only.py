@@ -73,7 +73,10 @@ def _chi2_and_depth(T, Xw_t, uv_t, U_t, K):
 
 
 def _lm(T, obs: _Observations, k, iters):
-    """At most ``iters`` LM iterations on the 6-dof pose; returns (T, iterations done)."""
+    """At most ``iters`` LM iterations on the 6-dof pose; returns (T, iterations done). In the BA's
+    compiled core (`fastba.pose_lm`, the same loop in C) where it runs."""
+    if fastba.available():
+        return fastba.pose_lm(obs.compiled, obs.Xw, T, k, iters, MIN_DEPTH)
     lam = 1e-5
     H, g, cost, _ = _linear_system(T, obs, k)
     for it in range(1, iters + 1):
