@@ -92,13 +92,11 @@ def test_a_bad_ahead_is_refused(ahead):
 
 
 def test_the_default_prepares_the_learned_network_ahead_and_the_others_in_line():
-    def ahead(kind, pipelined, value=None):
-        cfg = config_from_dict({"frontend": {"kind": kind, "prepare_ahead": value}})
-        return cfg.frontend.frames_ahead(pipelined)
+    def ahead(kind, value=None):
+        return config_from_dict({"frontend": {"kind": kind, "prepare_ahead": value}}).frontend.frames_ahead()
 
-    assert (ahead("learned", False), ahead("learned", True)) == (1, 2)
-    assert {ahead(kind, p) for kind in ("ncc", "orb") for p in (False, True)} == {0}
-    assert ahead("ncc", True, 3) == 3 and ahead("learned", False, 0) == 0
+    assert ahead("learned") == 2 and ahead("ncc") == ahead("orb") == 0
+    assert ahead("ncc", 3) == 3 and ahead("learned", 0) == 0
 
 
 @pytest.mark.parametrize("kind", ["ncc", "learned"])

@@ -7,7 +7,7 @@ frontend:
   min_distance_px: 10.0
   options: {}
   calibration: {}          # moment-covariance calibration; {} = the kind's fitted values (vo/config.py CALIBRATION)
-  prepare_ahead: null      # frames read and prepared ahead on background threads; 0: in line; null: learned 1 (2 pipelined), others 0
+  prepare_ahead: null      # frames read and prepared ahead on background threads; 0: in line; null: learned 2, others 0
 initializer:
   min_matches: 60
   ransac_iterations: 200

@@ -166,7 +166,7 @@ class PreparedImage:
     grey: np.ndarray
     features: object
     kind: str
-    ncc: object = None  #: full-resolution NccImage for the sub-pixel refinement (made on first use)
+    ncc: object = None  #: full-resolution NccImage for the sub-pixel refinement (made by `prepare`)
 
 
 class SimilarityTracker:
@@ -208,7 +208,8 @@ class SimilarityTracker:
 
     # --- per-image work -------------------------------------------------------------------------
     def prepare(self, image, name: str = "image") -> PreparedImage:
-        """Grey conversion + pyramid/network features of `image` (cached; see the module docstring)."""
+        """Grey conversion, pyramid/network features and, with the learned refinement, its full-resolution
+        NCC patch norms of `image` (cached; see the module docstring)."""
         if isinstance(image, PreparedImage):
             if image.kind != self.kind:
                 raise ConfigError(f"{name}: prepared by a {image.kind!r} tracker, this one is {self.kind!r}")
@@ -222,6 +223,8 @@ class SimilarityTracker:
         grey = to_grey_float32(image, name)
         with _torch_threads(self.options.threads):
             prepared = PreparedImage(grey, self.backend.prepare(grey, self.options.levels), self.kind)
+        if self.refine_radius:  # the refinement's patch norms too: per-image work, done where prepare runs
+            prepared.ncc = NccImage(grey, self.options.patch_radius, precompute=True)
         with self._cache_lock:
             self._cache[key] = (image, prepared)
             while len(self._cache) > self.options.cache_size:
@@ -339,7 +342,8 @@ class SimilarityTracker:
         return np.where(use[:, None], refined - origin + R, mu)
 
     def _ncc_image(self, prep: PreparedImage) -> NccImage:
-        """The full-resolution NCC image of a prepared image (made once, kept with it)."""
+        """The full-resolution NCC image of a prepared image (made once, kept with it: by `prepare`
+        where the refinement is on, here for a handle made without it)."""
         if prep.ncc is None:
             prep.ncc = NccImage(prep.grey, self.options.patch_radius)
         return prep.ncc

@@ -50,14 +50,14 @@ class FrontendConfig:
     #: value; only the time per frame changes
     prepare_ahead: int | None = None
 
-    def frames_ahead(self, pipelined_ba: bool) -> int:
+    def frames_ahead(self) -> int:
         """`prepare_ahead`, or where it is None the measured choice (docs/vo.md "Speed"): the learned
-        network ahead, one frame (two with the pipelined BA, whose main thread is shorter than the
-        network); the ncc pyramid in line, as a third busy thread beside the tracker and the BA
-        worker costs more than its 3 ms."""
+        network two frames ahead (two threads: two frames' networks use the time the main thread
+        leaves a core idle); the ncc pyramid in line, as a third busy thread beside the tracker and
+        the pipelined BA's worker costs more than its 3 ms."""
         if self.prepare_ahead is not None:
             return self.prepare_ahead
-        return (2 if pipelined_ba else 1) if self.kind == "learned" else 0
+        return 2 if self.kind == "learned" else 0
 
     def calibration_parameters(self) -> tuple | None:
         """(magnitude_exponent, anisotropy_exponent, reference_px2) applied to this front-end's

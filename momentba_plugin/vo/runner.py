@@ -191,8 +191,7 @@ class Runner:
                     kfs.write(ts, T)
                     kf_count += 1
 
-            ahead = self.config.frontend.frames_ahead(self.config.mapping.pipelined_ba)
-            frames = FrameSource(self.sequence, self.frames_total, vo.prepare, ahead)
+            frames = FrameSource(self.sequence, self.frames_total, vo.prepare, self.config.frontend.frames_ahead())
             try:
                 for item in tqdm(frames, total=self.frames_total, disable=not show, unit="frame",
                                  desc="momentba run"):
