@@ -118,3 +118,34 @@ def test_the_run_is_the_same_prepared_ahead_and_in_line(tmp_path, kind):
         np.testing.assert_array_equal(T, T0)
         assert s["counters"] == s0["counters"] and s["keyframes"] == s0["keyframes"]
         assert s["timings_ms_per_frame"]["prepare"] > 0
+
+
+def test_sigterm_stops_a_run_with_frames_read_ahead_and_leaves_no_thread(tmp_path):
+    """SIGTERM arriving while frames are read ahead (sent here by the reading thread itself at frame
+    30): the runner stops after its current frame, writes a consistent run, and its reader threads
+    are gone when run_sequence returns."""
+    import json
+    import os
+    import signal
+
+    from momentba_plugin.vo.simulation import GeometricWorld, OracleTracker, geometric_sequence
+
+    world = GeometricWorld(60, seed=1)
+    seq = geometric_sequence(world)
+    base = seq.loader
+
+    def loader(i):
+        if i == 30:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return base(i)
+
+    seq.loader = loader
+    before = {t.ident for t in threading.enumerate()}
+    cfg = config_from_dict({"frontend": {"num_features": 250, "prepare_ahead": 2}})
+    summary = run_sequence(seq, tmp_path, cfg, quiet=True, tracker=OracleTracker(world))
+    assert summary["status"] == "interrupted"
+    assert 26 <= summary["frames_processed"] <= 31  # stopped within a frame or two of the signal
+    t, T = read_trajectory(tmp_path / "trajectory.txt")
+    assert len(T) == summary["frames_tracked"] > 0
+    assert json.loads((tmp_path / "run.json").read_text())["status"] == "interrupted"
+    assert not [t for t in threading.enumerate() if t.ident not in before and t.name.startswith("momentba-prepare")]
