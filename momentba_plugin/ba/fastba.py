@@ -5,10 +5,12 @@
 `lm._State.evaluate`'s residuals, `schur.ReducedSystem` and its `solve` compute with numpy
 (gathers, reductions, one dense product per chunk of points), in loops over observations and
 points; `pose_lm` runs the LM iterations of `pose_only._lm` (a pose against fixed points) whole, so
-a tracked frame's pose-only step makes four calls instead of a few hundred numpy ones. The numpy code stays the reference and the fallback: `available` says when the kernel runs (built,
+a tracked frame's pose-only step makes four calls instead of a few hundred numpy ones. The numpy
+code stays the reference and the fallback: `available` says when the kernel runs (built,
 loadable, and MOMENTBA_NO_FASTPATH unset). One float64 build, no instruction-set instances (no
 MOMENTBA_FASTPATH_ISA): the same code runs on every x86-64 CPU. Results differ from numpy's by the
-order of the sums only (~1e-15 relative).
+order of the sums only (~1e-15 relative per linearisation; pose-only solutions, where a stopping
+test sees those last digits, within ~1e-9).
 """
 from __future__ import annotations
 

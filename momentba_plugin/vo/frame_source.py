@@ -1,4 +1,4 @@
-"""The frames of a run, read and prepared in order, optionally ahead on a background thread.
+"""The frames of a run, read and prepared in order, optionally ahead on background threads.
 
     with FrameSource(sequence, n, vo.prepare, ahead=1) as frames:
         for item in frames:          # ReadFrame, in index order 0 .. n-1
@@ -10,9 +10,9 @@ With ``ahead`` >= 1, frames i+1 .. i+ahead are read from the sequence and passed
 threads, one frame each, while the caller processes frame i. The network and OpenCV's image reading
 release the GIL, so on two cores the per-image work leaves the main thread's path: with one thread
 it is off the path while it takes less time than the rest of a frame; with two, two frames'
-networks share the core the main thread leaves idle (docs/vo.md "Speed"). ``ahead`` = 0 reads and prepares each frame in
-line, when it is asked for. Either way the frames and what `prepare` made of them are the same,
-so a run's output does not depend on ``ahead`` (tests/test_vo_frame_source.py).
+networks share the core the main thread leaves idle (docs/vo.md "Speed"). ``ahead`` = 0 reads and
+prepares each frame in line, when it is asked for. Either way the frames and what `prepare` made
+of them are the same, so a run's output does not depend on ``ahead`` (tests/test_vo_frame_source.py).
 
 A frame that cannot be read (DatasetError, OSError, ValueError from the sequence) comes as a
 ReadFrame with ``error`` set and the frames after it still come. Other exceptions, raised by the
