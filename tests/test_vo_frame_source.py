@@ -149,3 +149,29 @@ def test_sigterm_stops_a_run_with_frames_read_ahead_and_leaves_no_thread(tmp_pat
     assert len(T) == summary["frames_tracked"] > 0
     assert json.loads((tmp_path / "run.json").read_text())["status"] == "interrupted"
     assert not [t for t in threading.enumerate() if t.ident not in before and t.name.startswith("momentba-prepare")]
+
+
+def test_evaluation_workers_prepare_in_line():
+    """`momentba eval`'s pool workers and Ray tasks (`worker_init`) get one core's share: their
+    FrameSources read and prepare on the calling thread whatever `ahead` asks for."""
+    import subprocess
+    import sys
+
+    code = (
+        "import threading\n"
+        "from momentba_plugin.evaluation.jobs import worker_init\n"
+        "from momentba_plugin.vo.frame_source import FrameSource\n"
+        "names = []\n"
+        "class Seq:\n"
+        "    def __getitem__(self, i):\n"
+        "        names.append(threading.current_thread().name)\n"
+        "        return i\n"
+        "def items():\n"
+        "    with FrameSource(Seq(), 5, lambda f: ('prepared', f), ahead=2) as frames:\n"
+        "        return [item.frame for item in frames]\n"
+        "assert items() == [('prepared', i) for i in range(5)] and 'MainThread' not in names, names\n"
+        "names.clear()\n"
+        "worker_init()\n"
+        "assert items() == list(range(5)) and set(names) == {'MainThread'}, names\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

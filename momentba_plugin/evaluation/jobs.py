@@ -70,9 +70,13 @@ def run_job(job: Job, sequence=None, force: bool = False) -> dict:
 
 
 def worker_init() -> None:
-    """One thread per worker process: N workers share the cores instead of oversubscribing them."""
+    """One thread per worker process: N workers share the cores instead of oversubscribing them
+    (torch, OpenCV, and the VO's frames prepared in line, vo/frame_source.py)."""
     import cv2
     import torch
 
+    from momentba_plugin.vo.frame_source import prepare_in_line_here
+
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
+    prepare_in_line_here()

@@ -32,6 +32,17 @@ from momentba_plugin.errors import ConfigError, DatasetError
 
 #: what a sequence raises for a frame that cannot be read (the frame is skipped, the run goes on)
 UNREADABLE = (DatasetError, OSError, ValueError)
+#: set by `prepare_in_line_here`: every FrameSource of this process reads and prepares in line
+_in_line_here = False
+
+
+def prepare_in_line_here() -> None:
+    """Make every FrameSource of this process read and prepare its frames in line (ahead 0),
+    whatever the config asks for. For processes that are given one core's share (the pool workers
+    and Ray tasks of `momentba eval`, `evaluation.jobs.worker_init`): threads ahead would only
+    oversubscribe the cores and keep a malloc arena each. The output does not change."""
+    global _in_line_here
+    _in_line_here = True
 
 
 @dataclass
@@ -56,6 +67,7 @@ class FrameSource:
     def __init__(self, sequence, count: int, prepare: Callable, ahead: int = 1):
         if isinstance(ahead, bool) or not isinstance(ahead, int) or ahead < 0:
             raise ConfigError(f"frontend.prepare_ahead: expected an integer >= 0, got {ahead!r}")
+        ahead = 0 if _in_line_here else ahead
         self.sequence, self.count, self.prepare, self.ahead = sequence, int(count), prepare, ahead
         self._pool = ThreadPoolExecutor(ahead, thread_name_prefix="momentba-prepare") if ahead else None
         self._queued: deque = deque()  # futures of the frames read ahead, in index order
