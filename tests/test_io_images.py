@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from momentba_plugin.errors import DatasetError
-from momentba_plugin.io.images import read_depth, read_image
+from momentba_plugin.io.base import Frame, Sequence
+from momentba_plugin.io.images import FrameReader, read_depth, read_image
 
 
 @pytest.fixture
@@ -79,3 +80,16 @@ def test_depth_errors(tmp_path):
         read_depth(tmp_path / "rgb.png")
     with pytest.raises(DatasetError, match="depth map not found"):
         read_depth(tmp_path / "none.npy")
+
+
+def test_frame_reader_images_only_reads_no_depth(tmp_path):
+    image, depth = tmp_path / "0.png", tmp_path / "0_depth.png"
+    cv2.imwrite(str(image), np.full((6, 8), 7, np.uint8))
+    depth.write_bytes(b"not a png")
+    seq = Sequence("s", "folder", None, np.zeros(1), FrameReader([image], np.zeros(1), [depth], grey=True))
+    with pytest.raises(DatasetError, match="0_depth.png"):
+        seq[0]
+    frame = seq.images_only()[0]
+    assert frame.depth is None and frame.image.shape == (6, 8) and frame.image[0, 0] == 7
+    plain = Sequence("p", "folder", None, np.zeros(1), lambda i: Frame(0.0, np.zeros((2, 2), np.uint8)))
+    assert plain.images_only() is plain  # a loader without `images_only` is kept

@@ -37,6 +37,12 @@ def test_cli_output_loads_with_load_sequence_and_info(tmp_path, capsys):
     assert main(["info", str(out)]) == 0
     text = capsys.readouterr().out
     assert "synthetic" in text and "160x120" in text
+    images_only = seq.images_only()  # what the VO reads: the same images, no depth maps or labels
+    for i in range(3):
+        frame = images_only[i]
+        np.testing.assert_array_equal(frame.image, seq[i].image)
+        assert frame.depth is None and frame.labels is None and frame.path == seq[i].path
+    assert seq[0].depth is not None  # the sequence itself is unchanged
 
 
 def test_same_seed_same_bytes(tmp_path):

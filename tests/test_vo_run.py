@@ -177,3 +177,22 @@ def test_max_frames_limits_the_run(tmp_path):
     summary = run_sequence(geometric_sequence(world), tmp_path, config_from_dict(CFG), max_frames=25, quiet=True,
                            tracker=OracleTracker(world))
     assert summary["frames_total"] == 25 and max(summary["frame_indices"]) <= 24
+
+
+def test_runner_reads_the_images_only(tmp_path):
+    """The VO reads no depth maps or labels (Sequence.images_only): a folder whose depth files
+    cannot be read runs with no frame skipped, while reading its frames whole fails."""
+    from momentba_plugin.io import load_sequence
+    from momentba_plugin.io.synthetic import write_synthetic
+    from momentba_plugin.synth import render_sequence
+
+    folder = write_synthetic(render_sequence("corridor", 8, seed=4, width=160, height=120), tmp_path / "seq",
+                             progress=False)
+    for p in [*(folder / "depth").glob("*.png"), *(folder / "labels").glob("*.png")]:
+        p.write_bytes(b"not a png")
+    seq = load_sequence(folder)
+    with pytest.raises(DatasetError):
+        seq[0]
+    summary = run_sequence(seq, tmp_path / "out", config_from_dict({"frontend": {"kind": "ncc", "num_features": 200}}),
+                           quiet=True)
+    assert summary["frames_processed"] == 8 and summary["skipped_frame_indices"] == []

@@ -7,7 +7,7 @@ a ground-truth pose carry NaN rows and are counted by `groundtruth_valid`.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Iterator, Optional, Sequence as TypingSequence
 
 import numpy as np
@@ -64,6 +64,15 @@ class Sequence:
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):
             yield self.loader(i)
+
+    def images_only(self) -> "Sequence":
+        """This sequence with frames that carry their image only (depth and labels None), for a
+        consumer that reads nothing else, as the VO: a TartanAir depth map takes about as long to
+        read as its image. A loader that reads more than the image from disk has an
+        ``images_only()`` method giving the loader that does not (`io.images.FrameReader`, the
+        synthetic folders'); any other loader is kept, and its frames come complete."""
+        make = getattr(self.loader, "images_only", None)
+        return self if make is None else replace(self, loader=make())
 
     @property
     def groundtruth_valid(self) -> np.ndarray:

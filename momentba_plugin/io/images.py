@@ -110,6 +110,10 @@ class FrameReader:
         self.grey = grey
         self.depth_scale = depth_scale
 
+    def images_only(self) -> "FrameReader":
+        """The same reader without the depth maps (`Sequence.images_only`)."""
+        return FrameReader(self.image_paths, self.timestamps, None, self.grey, self.depth_scale)
+
     def __call__(self, i: int) -> Frame:
         depth_path = None if self.depth_paths is None else self.depth_paths[i]
         return Frame(

@@ -103,19 +103,29 @@ def load_folder(root: Path) -> Sequence:
     if n == 0:
         raise DatasetError(f"synthetic sequence {root}: groundtruth.txt has no poses")
     images = _frame_paths(root, "images", n)
-    depths = _frame_paths(root, "depth", n)
-    labels = _frame_paths(root, "labels", n)
-
-    def load(i: int) -> Frame:
-        image = read_image(images[i], grey=None)
-        if image.shape[:2] != (camera.height, camera.width):
-            raise DatasetError(f"image {images[i]} is {image.shape[1]}x{image.shape[0]} pixels but "
-                               f"camera.yaml says {camera.width}x{camera.height}")
-        return Frame(timestamp=float(timestamps[i]), image=image, depth=read_depth(depths[i], DEPTH_SCALE),
-                     index=i, labels=read_labels(labels[i]), path=str(images[i]))
-
+    load = _FolderLoader(camera, timestamps, images, _frame_paths(root, "depth", n), _frame_paths(root, "labels", n))
     return Sequence(name=root.name, format="synthetic", camera=camera, timestamps=timestamps, loader=load,
                     groundtruth=T_wc, root=str(root), image_paths=[str(p) for p in images])
+
+
+class _FolderLoader:
+    """`Sequence.loader` of a synthetic folder: frame i with its depth map and labels (px-aligned
+    with the image), or with the image only where `depths` / `labels` are None (`images_only`)."""
+
+    def __init__(self, camera, timestamps, images: list, depths: list | None, labels: list | None):
+        self.camera, self.timestamps, self.images, self.depths, self.labels = camera, timestamps, images, depths, labels
+
+    def images_only(self) -> "_FolderLoader":
+        return _FolderLoader(self.camera, self.timestamps, self.images, None, None)
+
+    def __call__(self, i: int) -> Frame:
+        image, camera = read_image(self.images[i], grey=None), self.camera
+        if image.shape[:2] != (camera.height, camera.width):
+            raise DatasetError(f"image {self.images[i]} is {image.shape[1]}x{image.shape[0]} pixels but "
+                               f"camera.yaml says {camera.width}x{camera.height}")
+        return Frame(timestamp=float(self.timestamps[i]), image=image,
+                     depth=None if self.depths is None else read_depth(self.depths[i], DEPTH_SCALE), index=i,
+                     labels=None if self.labels is None else read_labels(self.labels[i]), path=str(self.images[i]))
 
 
 def load_synthetic(path_or_spec: str) -> Sequence:

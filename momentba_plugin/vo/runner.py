@@ -191,7 +191,10 @@ class Runner:
                     kfs.write(ts, T)
                     kf_count += 1
 
-            frames = FrameSource(self.sequence, self.frames_total, vo.prepare, self.config.frontend.frames_ahead())
+            # the VO reads the images only (no depth maps or labels: on TartanAir a depth map costs
+            # as much to read as its image)
+            frames = FrameSource(self.sequence.images_only(), self.frames_total, vo.prepare,
+                                 self.config.frontend.frames_ahead())
             try:
                 for item in tqdm(frames, total=self.frames_total, disable=not show, unit="frame",
                                  desc="momentba run"):
