@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-import cv2
 import numpy as np
 import torch
 import torch.nn as nn
@@ -78,9 +77,9 @@ class DescriptorNet(nn.Module):
         """`forward` of one (H, W) float32 image for CPU inference: (score logits (h, w), unit-length
         descriptors (h*w, D), cell (j, i) in row j*w + i), the same values as forward + normalisation
         up to float rounding (see the tests) and cheaper, as it runs channels-last (call
-        `.to(memory_format=torch.channels_last)` on the module first, else it is slower), does the
-        one-channel first layer as OpenCV 3x3 filters (torch's convolution is slow with one input
-        channel), and the 1x1 fuse layer as two matrix products without the concatenation: its
+        `.to(memory_format=torch.channels_last)` on the module first, else it is slower; the
+        one-channel first layer then writes its output channels-last too), and does the 1x1 fuse
+        layer as two matrix products without the concatenation: its
         quarter-resolution part before the bilinear upsampling (both are linear, so they commute),
         its half-resolution part, the ReLU, the heads and the descriptors' normalisation on strips of
         `INFER_STRIP_ROWS` rows whose features stay in cache (timings in
@@ -90,15 +89,10 @@ class DescriptorNet(nn.Module):
         accumulates in float32), the fuse layer and the heads in float32. About 2x faster for those
         layers where the CPU has AMX (`bf16_is_fast`); features differ from float32 by about 0.2%
         (relative norm), unit descriptors by a cosine above 0.9999; tracking accuracy in docs/frontend-and-training.md."""
-        x = _normalise(torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32))[None, None])[0, 0].numpy()
-        conv = self.full[0]
-        first = np.empty((conv.out_channels,) + x.shape, np.float32)
-        for k in range(conv.out_channels):  # zero padding and cross-correlation, as Conv2d(padding=1)
-            cv2.filter2D(x, -1, conv.weight[k, 0].numpy(), dst=first[k], borderType=cv2.BORDER_CONSTANT,
-                         delta=float(conv.bias[k]))
-        hwc = torch.from_numpy(cv2.merge(list(first))).relu_().reshape(*x.shape, -1)  # (H, W, c1)
+        x = _normalise(torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32))[None, None])
+        first = self.full(x)  # channels-last (the module's weights are): (H, W, c1) in memory
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            half = self.down2(hwc.permute(2, 0, 1)[None])  # an NCHW view of channels-last memory
+            half = self.down2(first)
             quarter = self.down4(half)
         half, quarter = half.float(), quarter.float()  # no copy in float32
         h, w = half.shape[-2:]
