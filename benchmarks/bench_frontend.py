@@ -1,7 +1,7 @@
-"""Front-end speed at 640x480 with 1000 keypoints, per stage, beside ORB and OpenCV LK.
+"""Front-end speed (640x480 unless --size says otherwise) with 1000 keypoints, per stage, beside ORB and OpenCV LK.
 
     .venv/bin/python benchmarks/bench_frontend.py [--repeat 10] [--threads 1] [--previous] [--clock cpu]
-        [--kernel-threads N ...] [--weights DIR ...]
+        [--kernel-threads N ...] [--weights DIR ...] [--size 1226x370]
 
 A VO-like loop over a pair sequence: each frame is new (prepared once), the previous one is cached.
 Stages of SimilarityTracker.track (tracker.last_timings): the new frame's pyramid and network
@@ -14,7 +14,8 @@ frame interleaved with the default rows, rows with the compiled correlation kern
 covariance kernel stays on). --clock cpu times the calling thread's CPU time instead of the wall
 clock. --weights adds learned rows with other weights folders (e.g. another architecture), and
 --kernel-threads 1 2 rows with the correlation kernel on two threads (TrackerOptions.kernel_threads;
-compare on the wall clock: --clock cpu counts the calling thread only), both interleaved. Images: blurred-noise texture (so 1000 keypoints exist), shifted 3 px per frame.
+compare on the wall clock: --clock cpu counts the calling thread only), both interleaved. Images: blurred-noise texture (so 1000 keypoints exist), shifted 3 px per frame, 640x480
+unless --size gives another (1226x370: KITTI's).
 Other jobs share the cores: the load average is printed before and after; compare rows of one run.
 """
 from __future__ import annotations
@@ -114,15 +115,22 @@ def main(argv=None):
                         "every row, each further one adds rows (interleaved frame by frame)")
     p.add_argument("--weights", nargs="+", default=[], metavar="DIR",
                    help="also learned rows with these weights folders (interleaved frame by frame)")
+    p.add_argument("--size", default="640x480", metavar="WxH", help="image size (px)")
     args = p.parse_args(argv)
+    try:
+        width, height = (int(v) for v in args.size.lower().split("x"))
+    except ValueError:
+        p.error(f"--size: expected WIDTHxHEIGHT (e.g. 1226x370), got {args.size!r}")
+    if min(width, height) < 64:
+        p.error(f"--size: expected both sides >= 64 px, got {args.size!r}")
     torch.set_num_threads(args.threads)
     if args.clock == "cpu":  # the tracker's stage timer and this script's timers read the thread's CPU time
         global clock
         clock = time.thread_time
         tracker_module.time = SimpleNamespace(perf_counter=time.thread_time)
-    imgs = frames(args.repeat + 2)
+    imgs = frames(args.repeat + 2, height, width)
     kps = make_frontend("ncc", args.features).detect(imgs[0])
-    print(f"640x480, {len(kps)} keypoints, torch threads {args.threads}, medians of {args.repeat} frames (ms); "
+    print(f"{width}x{height}, {len(kps)} keypoints, torch threads {args.threads}, medians of {args.repeat} frames (ms); "
           f"{args.clock} clock; correlation kernel {fastcorr.instance() or 'off'}; "
           f"load average {os.getloadavg()[0]:.2f}\n")
     print("| front-end | network/pyramid | coarse | correlation | covariance | fb check | refine | finish | full step "
