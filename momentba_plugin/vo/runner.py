@@ -192,7 +192,7 @@ class Runner:
                     kf_count += 1
 
             # the VO reads the images only (no depth maps or labels: on TartanAir a depth map costs
-            # as much to read as its image)
+            # about as much to read as its image)
             frames = FrameSource(self.sequence.images_only(), self.frames_total, vo.prepare,
                                  self.config.frontend.frames_ahead())
             try:
