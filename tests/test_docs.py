@@ -261,6 +261,35 @@ def test_docs_describe_the_software_not_the_work():
     assert not hits, "\n".join(hits)
 
 
+def repeated_passages(text: str, lines: int = 5, min_chars: int = 300) -> list[tuple[int, int]]:
+    """(first line, repeat line), 1-based, of every run of `lines` lines (at least `min_chars`
+    characters) that appears a second time in `text`: a paragraph pasted twice."""
+    all_lines = text.splitlines()
+    first_seen: dict[str, int] = {}
+    repeats = []
+    for i in range(len(all_lines) - lines + 1):
+        passage = "\n".join(all_lines[i:i + lines])
+        if len(passage) < min_chars:
+            continue
+        if passage in first_seen:
+            repeats.append((first_seen[passage] + 1, i + 1))
+        else:
+            first_seen[passage] = i
+    return repeats
+
+
+def test_no_doc_repeats_a_passage():
+    hits = [f"{doc.relative_to(ROOT)}: lines {a} and {b}"
+            for doc in DOCS for a, b in repeated_passages(doc_text(doc))[:1]]
+    assert not hits, "a passage appears twice:\n" + "\n".join(hits)
+
+
+def test_the_repeat_check_catches_a_pasted_paragraph():
+    paragraph = "\n".join(f"line {k} of a paragraph long enough to count as a passage here" for k in range(6))
+    assert repeated_passages(f"{paragraph}\n\nother text\n\n{paragraph}") == [(1, 10), (2, 11)]
+    assert repeated_passages(f"{paragraph}\n\nother text") == []
+
+
 #: a hex word of 7-40 characters with a letter and a digit, not part of a number, path or name
 COMMIT_LIKE = re.compile(r"(?<![.\w/-])(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}(?![\w/-])")
 #: commits of other projects that the docs name (pyslam's tested commits)
