@@ -90,7 +90,7 @@ class DescriptorNet(nn.Module):
         layers where the CPU has AMX (`bf16_is_fast`); features differ from float32 by about 0.2%
         (relative norm), unit descriptors by a cosine above 0.9999; tracking accuracy in docs/frontend-and-training.md."""
         x = _normalise(torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32))[None, None])
-        first = self.full(x)  # channels-last (the module's weights are): (H, W, c1) in memory
+        first = self._first_layer(x)  # channels-last (the module's weights are): (H, W, c1) in memory
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             half = self.down2(first)
             quarter = self.down4(half)
@@ -114,6 +114,18 @@ class DescriptorNet(nn.Module):
             d = torch.addmm(self.desc_head.bias, f, desc_w, out=desc[a:a + step])
             d /= torch.linalg.vector_norm(d, dim=1, keepdim=True).clamp_min_(1e-12)
         return score.reshape(h, w).numpy(), desc.numpy()
+
+    def _first_layer(self, x: torch.Tensor) -> torch.Tensor:
+        """`self.full(x)` for one (1, 1, H, W) image, always through oneDNN where torch has it. torch
+        sends a one-image, one-channel 3x3 convolution of fewer than 20480 pixels (the 160x120 level of
+        a 640x480 pyramid) to its slow im2col path: 1.41 against 0.14 ms there, the same output within
+        float rounding (5e-7); larger images already take oneDNN."""
+        conv = self.full[0]
+        if not torch.backends.mkldnn.is_available():
+            return self.full(x)
+        out = torch.ops.aten.mkldnn_convolution(x, conv.weight, conv.bias, conv.padding, conv.stride,
+                                                conv.dilation, conv.groups)
+        return out.relu_()
 
 
 def bf16_is_fast() -> bool:
