@@ -2,6 +2,7 @@
 
     .venv/bin/python eval/real_pair_calibration.py [--trackers learned learned-norefine ncc]
         [--weights DIR] [--pairs 40] [--seed 0] [--features 1000] [--folder FRAMES] [--json OUT] [--eig-min X]
+        [--coarse-ambiguity K]
 
 Pairs: the validation block of the handheld clip (`train.handheld.split_frames`: frames 392-471 of
 ../shared/data/handheld_unlabelled/images, never trained on), `--pairs` frames spread evenly over it.
@@ -24,7 +25,8 @@ A --weights folder trained with learn_sigma_w / learn_eig_min is run with those 
   predicted sqrt(mean lambda_max) vs RMS error along the major axis), over the valid tracks and over
   the valid tracks within 3 px (a few gross errors decide a bin's RMS);
 - at eig_min: the share of the valid tracks within 3 px whose minor eigenvalue is the clamp's floor
-  (where the floor, not the response, sets Sigma). --eig-min X reruns with another floor (a diagnostic).
+  (where the floor, not the response, sets Sigma). --eig-min X reruns with another floor (a diagnostic);
+  --coarse-ambiguity K with the coarse levels' ambiguity covariance (TrackerOptions.coarse_ambiguity).
 Prints a markdown table; --json writes every number. Nothing here is used to choose settings of
 the shipped trackers on the test clips (KITTI, TartanAir): this is the handheld clip's held-out block.
 """
@@ -168,13 +170,17 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="write the report as JSON here")
     ap.add_argument("--eig-min", type=float, default=None,
                     help="diagnostic: this eigenvalue floor (px^2) for every tracker (numbers so chosen are no longer held out)")
+    ap.add_argument("--coarse-ambiguity", type=float, default=None,
+                    help="TrackerOptions.coarse_ambiguity for every tracker (the coarse levels' ambiguity covariance)")
     args = ap.parse_args(argv)
     overrides = {} if args.eig_min is None else {"eig_min": args.eig_min}
+    if args.coarse_ambiguity is not None:
+        overrides["coarse_ambiguity"] = args.coarse_ambiguity
     pairs = held_out_pairs(args.folder, args.pairs, args.seed)
     report = evaluate(args.trackers, pairs, weights=args.weights, features=args.features, overrides=overrides)
     print_table(report, f"Held-out real pairs: {len(pairs)} handheld validation frames "
                         f"{pairs[0][0]}-{pairs[-1][0]}, homography truth, seed {args.seed}, weights "
-                        f"{args.weights or 'shipped'}" + (f", eig_min {args.eig_min} px^2" if overrides else ""))
+                        f"{args.weights or 'shipped'}" + "".join(f", {k} {v:g}" for k, v in overrides.items()))
     if args.json:
         Path(args.json).write_text(json.dumps({"pairs": len(pairs), "frames": [p[0] for p in pairs],
                                                "seed": args.seed, "weights": args.weights or "shipped",

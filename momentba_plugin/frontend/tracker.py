@@ -36,9 +36,11 @@ import numpy as np
 import torch
 
 from momentba_plugin.covariance import CovFlag, locate_peaks, make_covariance, subpixel_peak
+from momentba_plugin.covariance.spectral import clamp_eigenvalues
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend import fastcorr
 from momentba_plugin.frontend.ambiguity import ambiguous
+from momentba_plugin.frontend.coarse_ambiguity import ambiguity_covariance
 from momentba_plugin.frontend.detector import DetectorOptions, select_keypoints, shi_tomasi_score
 from momentba_plugin.frontend.image import check_points, to_grey_float32
 from momentba_plugin.frontend.memory import keep_freed_memory
@@ -139,6 +141,12 @@ class TrackerOptions:
     #: that small window (the match is off by more) is not applied. None: the kind's default
     #: (DEFAULT_REFINE_RADIUS); 0: off.
     refine_radius: int | None = None
+    #: weight of the coarse levels' ambiguity covariance added to the final one (px^2; 0: off): on
+    #: each coarse level the second moment, under softmax(C / tau), of the response mass farther than
+    #: 2.5 cells from the cell the level chose (frontend.coarse_ambiguity), summed over the levels; the
+    #: sum's eigenvalues are then clamped to [eig_min, eig_max] again. Applies to the anisotropic and
+    #: isotropic covariances (isotropic: its trace / 2 * I)
+    coarse_ambiguity: float = 0.0
 
     def __post_init__(self):
         for name in ("search_radius", "coarse_radius", "inner_coarse_radius", "levels", "fb_radius", "patch_radius",
@@ -148,7 +156,7 @@ class TrackerOptions:
                 continue
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ConfigError(f"SimilarityTracker option {name}: expected an integer >= 1, got {value!r}")
-        for name in ("rel_threshold", "min_texture", "fill_texture", "min_peak_ratio"):
+        for name in ("rel_threshold", "min_texture", "fill_texture", "min_peak_ratio", "coarse_ambiguity"):
             value = getattr(self, name)
             if name in ("fill_texture", "min_peak_ratio") and value is None:
                 continue
@@ -195,6 +203,7 @@ class SimilarityTracker:
         if kind == "ncc" and self.refine_radius:
             raise ConfigError("SimilarityTracker option refine_radius: the ncc tracker's final map already is a "
                               "full-resolution NCC search; use 0")
+        self.covariance_kind = covariance
         self.covariance = make_covariance(covariance, tau=self.tau, sigma_w=opt.sigma_w,
                                           eig_min=opt.eig_min, eig_max=opt.eig_max)
         self.detector_options = DetectorOptions(num_features=num_features, nms_radius=opt.nms_radius,
@@ -282,10 +291,12 @@ class SimilarityTracker:
             kps = np.where(bad_input[:, None], 0.0, kps)
             centres = np.where(bad_input[:, None], 0.0, centres)
         levels = min(self.backend.num_levels(ref.features), self.backend.num_levels(cur.features))
+        with_ambiguity = opt.coarse_ambiguity > 0 and self.covariance_kind in ("anisotropic", "isotropic")
+        ambiguity = torch.zeros(len(kps), 2, 2, dtype=torch.float64) if with_ambiguity else None
         for level in range(levels - 1, 0, -1):
             inner = level < levels - 1 and opt.inner_coarse_radius is not None
             R = opt.inner_coarse_radius if inner else opt.coarse_radius
-            centres = self._refine_centres(ref, cur, level, kps, centres, R)
+            centres = self._refine_centres(ref, cur, level, kps, centres, R, ambiguity)
         lap("coarse")
         resp, valid = self.backend.responses(ref.features, cur.features, 0, kps, centres, opt.search_radius)
         lap("correlation")
@@ -300,6 +311,7 @@ class SimilarityTracker:
         else:
             cov = self.covariance.from_response(resp, valid)
         lap("covariance")
+        Sigma = cov.Sigma if ambiguity is None else self._with_ambiguity(cov.Sigma, ambiguity)
         matched = origin + cov.mu.double().numpy() - opt.search_radius
         score = cov.peak.numpy().astype(np.float32)
         flags = cov.flags.numpy().astype(np.int32)
@@ -323,7 +335,7 @@ class SimilarityTracker:
         response, inside = resp.numpy(), valid.numpy()  # resp is this call's own tensor
         cut = np.flatnonzero(~inside.all(axis=(1, 2)))  # maps with cells outside valid (few): those set to 0
         response[cut] = np.where(inside[cut], response[cut], 0.0)
-        result = TrackResult(matched, ok, cov.Sigma.double().numpy(), response, score, origin, flags, fb_error)
+        result = TrackResult(matched, ok, Sigma.double().numpy(), response, score, origin, flags, fb_error)
         if bad_input.any():
             _mark_bad_input(result, bad_input, self.options.eig_max)
         lap("finish")
@@ -348,9 +360,18 @@ class SimilarityTracker:
             prep.ncc = NccImage(prep.grey, self.options.patch_radius)
         return prep.ncc
 
-    def _refine_centres(self, ref, cur, level, kps, centres, R):
+    def _with_ambiguity(self, Sigma: torch.Tensor, ambiguity: torch.Tensor) -> torch.Tensor:
+        """The final covariances (N, 2, 2) px^2 plus coarse_ambiguity times the coarse levels' ambiguity
+        covariance (isotropic: as trace / 2 * I), eigenvalues clamped to [eig_min, eig_max]."""
+        extra = self.options.coarse_ambiguity * ambiguity
+        if self.covariance_kind == "isotropic":
+            extra = 0.5 * extra.diagonal(dim1=-2, dim2=-1).sum(-1)[:, None, None] * torch.eye(2, dtype=extra.dtype)
+        return clamp_eigenvalues(Sigma.double() + extra, self.options.eig_min, self.options.eig_max)[0]
+
+    def _refine_centres(self, ref, cur, level, kps, centres, R, ambiguity=None):
         """One coarse level: search +-R cells around centres/2^l; return the new full-resolution centres
-        (the old ones where the peak does not beat the centre's response by coarse_margin).
+        (the old ones where the peak does not beat the centre's response by coarse_margin). With
+        `ambiguity` (N, 2, 2) px^2, adds this level's `ambiguity_covariance` about the chosen cell to it.
 
         Only the displacement matters here, so a keypoint too close to the border for a patch at this
         level is represented by the nearest point that is far enough inside (same displacement)."""
@@ -366,6 +387,9 @@ class SimilarityTracker:
         at_centre = torch.where(valid[:, R, R], resp[:, R, R], torch.full_like(peak, -torch.inf))
         better = (peak - at_centre > self.options.coarse_margin).numpy()  # False where peak is -inf
         usable = better & np.isfinite(peak.numpy()) & np.isfinite(found).all(1)
+        if ambiguity is not None:
+            chosen = torch.where(torch.from_numpy(usable)[:, None], mu.double(), torch.full_like(mu.double(), float(R)))
+            ambiguity += ambiguity_covariance(resp, valid, chosen, tau=self.tau, cell_px=s)
         return np.where(usable[:, None], found, centres)
 
     def _forward_backward(self, ref, cur, kps, matched, centres):

@@ -1,0 +1,7 @@
+# The coarse levels' ambiguity covariance added to each match's covariance, weight 0.25
+# (TrackerOptions.coarse_ambiguity, frontend/coarse_ambiguity.py; docs/covariance.md "A wrong coarse choice"),
+# the VO defaults otherwise:
+#   momentba eval eval/experiments/coarse_ambiguity_choice.yaml --out eval_out/coarse_ambiguity_choice --workers 2
+frontend:
+  options:
+    coarse_ambiguity: 0.25
