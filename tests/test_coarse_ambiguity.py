@@ -10,7 +10,7 @@ import torch
 
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.coarse_ambiguity import ambiguity_covariance
-from momentba_plugin.frontend.tracker import SimilarityTracker
+from momentba_plugin.frontend.tracker import DEFAULT_COARSE_AMBIGUITY, SimilarityTracker
 
 
 def two_peak_map(size=25, chosen=(12, 12), other=(20, 5), gap=0.03):
@@ -59,27 +59,54 @@ def stripes(h=160, w=240, period=16, seed=0):
 
 
 @pytest.mark.parametrize("kind", ["ncc", "learned"])
-def test_tracker_adds_it_along_the_repetition_and_nothing_when_off(kind):
-    """A 40 px period: outside the final 41x41 map, inside the coarse levels' reach. The final map
-    sees one mode (small covariance) whether or not the coarse level chose the right period; the
-    coarse ambiguity covariance raises the variance along x, the repetition, to the eig_max clamp."""
-    img, shift = stripes(period=40), 3
+def test_a_match_one_period_off_gets_a_large_variance_along_the_repetition(kind):
+    """A 40 px period: outside the final 41x41 map, inside the coarse levels' reach. A coarse level
+    that moves the search onto the wrong period leaves a sharp final peak (small covariance); the
+    coarse ambiguity covariance raises its variance along x, the repetition, to the eig_max clamp."""
+    img = stripes(period=40)
     kps = np.array([[120.0, 80.0], [100.0, 60.0], [140.0, 100.0]])
-    shifted = np.roll(img, shift, axis=1)
-    off = SimilarityTracker(kind).track(img, shifted, kps)
-    on = SimilarityTracker(kind, coarse_ambiguity=1.0).track(img, shifted, kps)
-    np.testing.assert_array_equal(on.kps, off.kps)
-    np.testing.assert_array_equal(on.valid, off.valid)
-    assert off.valid.all() and (off.cov[:, 0, 0] < 2.0).all()
-    if kind == "ncc":  # the motivating case: a confident match one period off
-        assert (np.abs(off.kps[:, 0] - kps[:, 0] - (shift - 40)) < 1.0).all()
-    np.testing.assert_allclose(on.cov[:, 0, 0], 100.0, rtol=1e-4)  # eig_max (the major axis within a degree of x)
-    assert (on.cov[:, 1, 1] - off.cov[:, 1, 1] < 0.15 * (on.cov[:, 0, 0] - off.cov[:, 0, 0])).all()
-    iso = SimilarityTracker(kind, covariance="isotropic", coarse_ambiguity=1.0).track(img, shifted, kps)
-    iso_off = SimilarityTracker(kind, covariance="isotropic").track(img, shifted, kps)
+    wrong_seen = 0
+    for shift in (3, 8, 12):
+        shifted = np.roll(img, shift, axis=1)
+        off = SimilarityTracker(kind, coarse_ambiguity=0).track(img, shifted, kps)
+        on = SimilarityTracker(kind, coarse_ambiguity=1.0).track(img, shifted, kps)
+        np.testing.assert_array_equal(on.kps, off.kps)
+        np.testing.assert_array_equal(on.valid, off.valid)
+        assert off.valid.all()
+        wrong = np.abs(off.kps[:, 0] - kps[:, 0] - shift) > 20  # a period off
+        wrong_seen += wrong.sum()
+        assert (off.cov[wrong, 0, 0] < 2.0).all()  # the final map alone is confident
+        np.testing.assert_allclose(on.cov[wrong, 0, 0], 100.0, rtol=1e-3)  # eig_max, major axis along x
+        assert (on.cov[wrong, 1, 1] < 0.15 * on.cov[wrong, 0, 0]).all()
+        assert (on.cov[:, 0, 0] >= off.cov[:, 0, 0] - 1e-4).all()  # it only adds
+    assert wrong_seen >= 1
+
+
+def test_isotropic_takes_half_the_trace():
+    img = stripes(period=40)
+    kps, shifted = np.array([[120.0, 80.0], [100.0, 60.0]]), np.roll(img, 3, axis=1)
+    iso = SimilarityTracker("ncc", covariance="isotropic", coarse_ambiguity=1.0).track(img, shifted, kps)
+    iso_off = SimilarityTracker("ncc", covariance="isotropic").track(img, shifted, kps)
     np.testing.assert_allclose(iso.cov[:, 0, 1], 0.0, atol=1e-12)
     np.testing.assert_allclose(iso.cov[:, 0, 0], iso.cov[:, 1, 1])
     assert (iso.cov[:, 0, 0] > iso_off.cov[:, 0, 0] + 10.0).all()
+
+
+def test_a_level_that_keeps_its_centre_adds_nothing():
+    """With the search started at the true position (a perfect prediction) no coarse level moves,
+    so the covariances equal those without the term, though every map sees the other periods."""
+    img = stripes(period=40)
+    kps = np.array([[120.0, 80.0], [100.0, 60.0], [140.0, 100.0]])
+    shifted = np.roll(img, 12, axis=1)
+    predicted = kps + [12.0, 0.0]
+    off = SimilarityTracker("learned", coarse_ambiguity=0).track(img, shifted, kps, predicted)
+    on = SimilarityTracker("learned", coarse_ambiguity=1.0).track(img, shifted, kps, predicted)
+    np.testing.assert_array_equal(on.cov, off.cov)
+
+
+def test_defaults_per_kind():
+    assert SimilarityTracker("learned").coarse_ambiguity == DEFAULT_COARSE_AMBIGUITY["learned"] > 0
+    assert SimilarityTracker("ncc").coarse_ambiguity == DEFAULT_COARSE_AMBIGUITY["ncc"] == 0
 
 
 def test_constant_covariances_stay_constant_and_negative_weight_is_refused():

@@ -12,7 +12,9 @@ Under softmax(C / tau) over its valid cells, the probability mass P_k of the cel
 
 is the second moment of the displacement that such an error would cause (no window: a far
 alternative matters most). `SimilarityTracker` adds `coarse_ambiguity` times the sum of it over the
-coarse levels to the final covariance (TrackerOptions.coarse_ambiguity; docs/covariance.md).
+coarse levels that moved the search centre to the final covariance (a level that keeps its centre,
+the prediction or the keypoint, chose nothing among the map's modes); TrackerOptions.coarse_ambiguity,
+docs/covariance.md "A wrong coarse choice".
 """
 from __future__ import annotations
 
