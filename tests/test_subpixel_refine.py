@@ -20,7 +20,8 @@ def tracks():
     a, b = shifted_pair(SHIFT)
     out = {}
     for radius in (0, 2):
-        tracker = SimilarityTracker("learned", 300, refine_radius=radius)
+        # the final map's covariance alone (the coarse levels' term is tests/test_coarse_ambiguity.py's)
+        tracker = SimilarityTracker("learned", 300, refine_radius=radius, coarse_ambiguity=0)
         kps = tracker.detect(a)
         kps = kps[inside(kps, SHIFT)]
         res = tracker.track(a, b, kps)
