@@ -106,7 +106,7 @@ def test_track_samples_are_the_trackers_own_maps(kind):
     big = cv2.GaussianBlur(rng.uniform(0, 1, (260, 340)).astype(np.float32), (0, 0), 2.0)
     shift = np.array([3.0, -2.0])
     a, b = big[10:250, 10:330], big[12:252, 7:327]  # b(x) = a(x - shift): content moves by +shift
-    tracker = SimilarityTracker(kind, num_features=120)
+    tracker = SimilarityTracker(kind, num_features=120, coarse_ambiguity=0)  # Sigma from the final map alone
     kps = tracker.detect(a)
     s = track_samples(tracker, a, b, kps, kps + shift, labels=np.full(len(kps), 3))
     res = tracker.track(a, b, kps)
