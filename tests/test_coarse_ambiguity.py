@@ -29,19 +29,19 @@ def test_two_cells_give_the_mixture_second_moment():
     S = ambiguity_covariance(C, valid, torch.tensor([[12.0, 12.0]]), tau=tau, cell_px=cell_px)[0].numpy()
     p = math.exp(-gap / tau) / (1 + math.exp(-gap / tau))  # softmax mass of the other cell
     d = np.array([20 - 12, 5 - 12]) * cell_px  # px
-    np.testing.assert_allclose(S, p * np.outer(d, d), rtol=1e-9)
+    np.testing.assert_allclose(S, p * np.outer(d, d), rtol=1e-5)  # float32 probabilities
 
 
 def test_mass_near_the_chosen_cell_and_invalid_cells_do_not_count():
     C, valid = two_peak_map(other=(14, 13))  # sqrt(5) < 2.5 cells away: the same mode
     S = ambiguity_covariance(C, valid, torch.tensor([[12.0, 12.0]]), tau=0.02, cell_px=2.0)
-    assert torch.count_nonzero(S) == 0
+    assert S.abs().max() < 1e-9  # px^2: zero but for the rounding of the whole-map minus near-cell moments
     C, valid = two_peak_map()
     valid[0, 5, 20] = False  # the far cell masked
     C[0, 0, 0] = float("nan")  # NaN cells are ignored even where valid says yes
     valid[0, 0, 0] = True
     S = ambiguity_covariance(C, valid, torch.tensor([[12.0, 12.0]]), tau=0.02, cell_px=2.0)
-    assert torch.count_nonzero(S) == 0
+    assert S.abs().max() < 1e-9
 
 
 def test_a_map_without_valid_cells_gives_zero_not_nan():

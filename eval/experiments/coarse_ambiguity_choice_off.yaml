@@ -1,5 +1,5 @@
 # Choosing TrackerOptions.coarse_ambiguity (docs/covariance.md "A wrong coarse choice"): every scene of the
-# renderer with seeds 0 and 1 (the synthetic suite's seeds 2 and 3 stay held out), 60 frames, the default (coarse_ambiguity 0)
+# renderer with seeds 0 and 1 (the synthetic suite's seeds 2 and 3 stay held out), 60 frames, coarse_ambiguity 0 (off for both kinds)
 #   momentba eval eval/experiments/coarse_ambiguity_choice_off.yaml --out eval_out/coarse_ambiguity_choice_off --workers 2
 sequences:
   - {path: "synthetic:room:60:0"}
@@ -18,5 +18,5 @@ sequences:
   - {path: "synthetic:street:60:1"}
 frontends: [learned, ncc]
 covariances: [anisotropic]
-vo_config: ../configs/default.yaml
+vo_config: ../configs/coarse_ambiguity_off.yaml
 delta: 1

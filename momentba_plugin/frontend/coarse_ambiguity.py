@@ -18,9 +18,25 @@ docs/covariance.md "A wrong coarse choice".
 """
 from __future__ import annotations
 
+from functools import lru_cache
+
+import numpy as np
 import torch
 
-from momentba_plugin.covariance.moments import outside_to_neg_inf
+
+#: C / tau below the map's maximum, beyond which a cell's probability counts as exp(-40) = 4e-18 (no
+#: float32 denormals, which are about 10x slower to compute with; the far cells' second moment moves
+#: by less than 1e-10 px^2 in all)
+_LOGIT_FLOOR = -40.0
+
+
+@lru_cache(maxsize=8)
+def _basis(h: int, w: int) -> torch.Tensor:
+    """(h*w, 6) float32 [1, x, y, x^2, x y, y^2] of the cells of an h x w map, x and y about the
+    map's centre cell (small values: the moments below lose no precision in float32)."""
+    y, x = np.mgrid[0:h, 0:w].reshape(2, -1).astype(np.float64)
+    x, y = x - (w - 1) / 2, y - (h - 1) / 2
+    return torch.from_numpy(np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1).astype(np.float32))
 
 
 def ambiguity_covariance(response: torch.Tensor, valid: torch.Tensor | None, chosen: torch.Tensor, *,
@@ -28,24 +44,32 @@ def ambiguity_covariance(response: torch.Tensor, valid: torch.Tensor | None, cho
     """Sigma_amb (N, 2, 2) float64 px^2 of the module docstring for maps `response` (N, H, W)
     (cosine or NCC, the units tau is in), `valid` (N, H, W) bool or None (NaN cells count as
     invalid too), `chosen` (N, 2) the chosen cell (x = column, y = row, map cells; may be
-    fractional), `cell_px` image px per map cell. A map with no valid cell gives 0."""
+    fractional), `cell_px` image px per map cell. A map with no valid cell gives 0.
+
+    P is set to 0 on the cells within `exclude` of the chosen one; the far cells' raw moments are
+    then one matrix product with the cells' basis [1, x, y, x^2, xy, y^2], and the second moment
+    about c follows from them."""
     n, h, w = response.shape
     if n == 0:
         return torch.zeros(0, 2, 2, dtype=torch.float64)
-    C = response.double()
-    ok = ~torch.isnan(C) if valid is None else valid & ~torch.isnan(C)
-    logits = outside_to_neg_inf(C / tau, ok)
-    top = logits.amax(dim=(1, 2), keepdim=True)
-    top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))  # all-invalid maps: P = 0
-    P = torch.exp(logits - top)
-    P = P / P.sum(dim=(1, 2), keepdim=True).clamp_min(1e-300)
-    ys = torch.arange(h, dtype=torch.float64).view(1, h, 1)
-    xs = torch.arange(w, dtype=torch.float64).view(1, 1, w)
-    dx = xs - chosen[:, 0].double().view(n, 1, 1)
-    dy = ys - chosen[:, 1].double().view(n, 1, 1)
-    P = torch.where(dx * dx + dy * dy > exclude * exclude, P, torch.zeros_like(P))
-    sxx = (P * dx * dx).sum(dim=(1, 2))
-    sxy = (P * dx * dy).sum(dim=(1, 2))
-    syy = (P * dy * dy).sum(dim=(1, 2))
-    out = torch.stack([torch.stack([sxx, sxy], -1), torch.stack([sxy, syy], -1)], -2)
-    return out * cell_px ** 2
+    C = response.detach().float().reshape(n, h * w)
+    ok = ~torch.isnan(C) if valid is None else valid.reshape(n, h * w) & ~torch.isnan(C)
+    logits = torch.where(ok, C, float("-inf"))
+    top = logits.amax(dim=1, keepdim=True)
+    top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))  # no valid cell: every P is 0
+    P = logits.sub_(top).mul_(1.0 / tau).clamp_min_(_LOGIT_FLOOR).exp_().mul_(ok)  # invalid cells: 0
+    P /= P.sum(dim=1, keepdim=True).clamp_min_(1e-30)
+    c = chosen.detach().double().numpy()
+    r = int(np.ceil(exclude))
+    oy, ox = np.mgrid[-r:r + 1, -r:r + 1].reshape(2, -1)
+    kx, ky = np.rint(c[:, :1]) + ox, np.rint(c[:, 1:]) + oy  # (n, (2r+1)^2): the block around c
+    near = ((kx - c[:, :1]) ** 2 + (ky - c[:, 1:]) ** 2 <= exclude * exclude) & (kx >= 0) & (kx < w) & (ky >= 0) & (ky < h)
+    rows, cols = np.nonzero(near)
+    P[torch.from_numpy(rows), torch.from_numpy((ky * w + kx)[rows, cols].astype(np.int64))] = 0.0
+    m0, mx, my, mxx, mxy, myy = (P @ _basis(h, w)).double().numpy().T
+    cx, cy = c[:, 0] - (w - 1) / 2, c[:, 1] - (h - 1) / 2  # c in the basis' coordinates
+    sxx = mxx - 2 * cx * mx + cx * cx * m0
+    sxy = mxy - cx * my - cy * mx + cx * cy * m0
+    syy = myy - 2 * cy * my + cy * cy * m0
+    out = np.stack([np.stack([sxx, sxy], -1), np.stack([sxy, syy], -1)], -2) * cell_px ** 2
+    return torch.from_numpy(out)
