@@ -10,7 +10,7 @@ import torch
 
 from momentba_plugin.errors import ConfigError
 from momentba_plugin.frontend.coarse_ambiguity import ambiguity_covariance
-from momentba_plugin.frontend.tracker import DEFAULT_COARSE_AMBIGUITY, SimilarityTracker
+from momentba_plugin.frontend.tracker import SimilarityTracker
 
 
 def two_peak_map(size=25, chosen=(12, 12), other=(20, 5), gap=0.03):
@@ -104,9 +104,13 @@ def test_a_level_that_keeps_its_centre_adds_nothing():
     np.testing.assert_array_equal(on.cov, off.cov)
 
 
-def test_defaults_per_kind():
-    assert SimilarityTracker("learned").coarse_ambiguity == DEFAULT_COARSE_AMBIGUITY["learned"] > 0
-    assert SimilarityTracker("ncc").coarse_ambiguity == DEFAULT_COARSE_AMBIGUITY["ncc"] == 0
+def test_off_by_default():
+    img = stripes(period=40)
+    kps, shifted = np.array([[120.0, 80.0], [100.0, 60.0]]), np.roll(img, 3, axis=1)
+    for kind in ("ncc", "learned"):
+        default = SimilarityTracker(kind).track(img, shifted, kps)
+        off = SimilarityTracker(kind, coarse_ambiguity=0).track(img, shifted, kps)
+        np.testing.assert_array_equal(default.cov, off.cov)
 
 
 def test_constant_covariances_stay_constant_and_negative_weight_is_refused():

@@ -1,6 +1,5 @@
-# The coarse levels' ambiguity covariance with weight 0.25 for every kind (TrackerOptions.coarse_ambiguity,
-# frontend/coarse_ambiguity.py; docs/covariance.md "A wrong coarse choice"): the learned default, and
-# for ncc (default 0) the weight it was measured with; the VO defaults otherwise:
+# The coarse levels' ambiguity covariance with weight 0.25 (TrackerOptions.coarse_ambiguity, off by default;
+# frontend/coarse_ambiguity.py; docs/covariance.md "A wrong coarse choice"), the VO defaults otherwise:
 #   momentba eval eval/experiments/coarse_ambiguity_choice.yaml --out eval_out/coarse_ambiguity_choice --workers 2
 frontend:
   options:

@@ -1,6 +1,6 @@
 # The held-out check of TrackerOptions.coarse_ambiguity (docs/covariance.md "A wrong coarse choice"): the synthetic
 # suite (synthetic_suite.yaml's sequences: every scene, seeds 2 and 3, 60 frames), learned anisotropic, without the
-# term, beside synthetic_suite.yaml's learned anisotropic rows (the default, with it)
+# term, beside coarse_ambiguity_suite.yaml (with it)
 #   momentba eval eval/experiments/coarse_ambiguity_suite_off.yaml --out eval_out/coarse_ambiguity_suite_off --workers 2
 sequences:
   - {path: "synthetic:room:60:2"}

@@ -64,12 +64,6 @@ DEFAULT_PEAK_RATIO = {"learned": 1.5, "ncc": 1.0}
 #: 5x5 full-resolution NCC search around it halves that (0.22-0.23 px, 0.46 px) and keeps the same
 #: tracks within 3 px. ncc: its final map already is that search.
 DEFAULT_REFINE_RADIUS = {"learned": 2, "ncc": 0}
-#: TrackerOptions.coarse_ambiguity per kind (0: off), chosen on the handheld clip's validation block
-#: and the synthetic scenes' seeds 0 and 1 (docs/covariance.md "A wrong coarse choice"): learned 0.25
-#: lifts the DAC Spearman of held-out real pairs from 0.44-0.92 to 0.93-1.00 over five seeds with
-#: the VO's r_rel unchanged on the scenes; for ncc it costs the ranking of the good tracks (0.83-0.99
-#: -> 0.72-0.94) and the VO's accuracy (+2.8 % median per sequence, up to +25 %), so it stays off
-DEFAULT_COARSE_AMBIGUITY = {"learned": 0.25, "ncc": 0.0}
 
 
 @dataclass(frozen=True)
@@ -147,14 +141,17 @@ class TrackerOptions:
     #: that small window (the match is off by more) is not applied. None: the kind's default
     #: (DEFAULT_REFINE_RADIUS); 0: off.
     refine_radius: int | None = None
-    #: weight of the coarse levels' ambiguity covariance added to the final one (0: off; None: the
-    #: kind's default, DEFAULT_COARSE_AMBIGUITY): on each coarse level that moved the search centre,
-    #: the second moment (px^2), under softmax(C / tau), of the response mass farther than 2.5 cells
-    #: from the cell it moved to (frontend.coarse_ambiguity), summed over the levels; the sum's
-    #: eigenvalues are then clamped to [eig_min, eig_max] again. A level that keeps its centre (the
-    #: prediction, or the keypoint) chose nothing among the map's modes and adds nothing. Applies to
-    #: the anisotropic and isotropic covariances (isotropic: its trace / 2 * I)
-    coarse_ambiguity: float | None = None
+    #: weight of the coarse levels' ambiguity covariance added to the final one (0: off): on each
+    #: coarse level that moved the search centre, the second moment (px^2), under softmax(C / tau), of
+    #: the response mass farther than 2.5 cells from the cell it moved to (frontend.coarse_ambiguity),
+    #: summed over the levels; the sum's eigenvalues are then clamped to [eig_min, eig_max] again. A
+    #: level that keeps its centre (the prediction, or the keypoint) chose nothing among the map's
+    #: modes and adds nothing. Applies to the anisotropic and isotropic covariances (isotropic: its
+    #: trace / 2 * I). Off by default: learned 0.25 ranks the errors of held-out real pairs far better
+    #: (DAC Spearman 0.44-0.92 -> 0.93-1.00 over five seeds) with the VO unchanged on the synthetic
+    #: scenes, but the shared TartanAir clip's learned anisotropic r_rel left its spread (docs/covariance.md
+    #: "A wrong coarse choice")
+    coarse_ambiguity: float = 0.0
 
     def __post_init__(self):
         for name in ("search_radius", "coarse_radius", "inner_coarse_radius", "levels", "fb_radius", "patch_radius",
@@ -166,7 +163,7 @@ class TrackerOptions:
                 raise ConfigError(f"SimilarityTracker option {name}: expected an integer >= 1, got {value!r}")
         for name in ("rel_threshold", "min_texture", "fill_texture", "min_peak_ratio", "coarse_ambiguity"):
             value = getattr(self, name)
-            if name in ("fill_texture", "min_peak_ratio", "coarse_ambiguity") and value is None:
+            if name in ("fill_texture", "min_peak_ratio") and value is None:
                 continue
             if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not value >= 0:
                 raise ConfigError(f"SimilarityTracker option {name}: expected a number >= 0, got {value!r}")
@@ -208,8 +205,6 @@ class SimilarityTracker:
         self.min_score = float(self.backend.default_min_score if opt.min_score is None else opt.min_score)
         self.fill_texture = float(DEFAULT_FILL_TEXTURE[kind] if opt.fill_texture is None else opt.fill_texture)
         self.refine_radius = int(DEFAULT_REFINE_RADIUS[kind] if opt.refine_radius is None else opt.refine_radius)
-        self.coarse_ambiguity = float(DEFAULT_COARSE_AMBIGUITY[kind] if opt.coarse_ambiguity is None
-                                      else opt.coarse_ambiguity)
         if kind == "ncc" and self.refine_radius:
             raise ConfigError("SimilarityTracker option refine_radius: the ncc tracker's final map already is a "
                               "full-resolution NCC search; use 0")
@@ -301,7 +296,7 @@ class SimilarityTracker:
             kps = np.where(bad_input[:, None], 0.0, kps)
             centres = np.where(bad_input[:, None], 0.0, centres)
         levels = min(self.backend.num_levels(ref.features), self.backend.num_levels(cur.features))
-        with_ambiguity = self.coarse_ambiguity > 0 and self.covariance_kind in ("anisotropic", "isotropic")
+        with_ambiguity = opt.coarse_ambiguity > 0 and self.covariance_kind in ("anisotropic", "isotropic")
         ambiguity = torch.zeros(len(kps), 2, 2, dtype=torch.float64) if with_ambiguity else None
         for level in range(levels - 1, 0, -1):
             inner = level < levels - 1 and opt.inner_coarse_radius is not None
@@ -373,7 +368,7 @@ class SimilarityTracker:
     def _with_ambiguity(self, Sigma: torch.Tensor, ambiguity: torch.Tensor) -> torch.Tensor:
         """The final covariances (N, 2, 2) px^2 plus coarse_ambiguity times the coarse levels' ambiguity
         covariance (isotropic: as trace / 2 * I), eigenvalues clamped to [eig_min, eig_max]."""
-        extra = self.coarse_ambiguity * ambiguity
+        extra = self.options.coarse_ambiguity * ambiguity
         if self.covariance_kind == "isotropic":
             extra = 0.5 * extra.diagonal(dim1=-2, dim2=-1).sum(-1)[:, None, None] * torch.eye(2, dtype=extra.dtype)
         return clamp_eigenvalues(Sigma.double() + extra, self.options.eig_min, self.options.eig_max)[0]
