@@ -1,7 +1,7 @@
 """Front-end speed (640x480 unless --size says otherwise) with 1000 keypoints, per stage, beside ORB and OpenCV LK.
 
     .venv/bin/python benchmarks/bench_frontend.py [--repeat 10] [--threads 1] [--previous] [--clock cpu]
-        [--kernel-threads N ...] [--weights DIR ...] [--size 1226x370]
+        [--kernel-threads N ...] [--weights DIR ...] [--coarse-ambiguity K ...] [--size 1226x370]
 
 A VO-like loop over a pair sequence: each frame is new (prepared once), the previous one is cached.
 Stages of SimilarityTracker.track (tracker.last_timings): the new frame's pyramid and network
@@ -14,7 +14,9 @@ frame interleaved with the default rows, rows with the compiled correlation kern
 covariance kernel stays on). --clock cpu times the calling thread's CPU time instead of the wall
 clock. --weights adds learned rows with other weights folders (e.g. another architecture), and
 --kernel-threads 1 2 rows with the correlation kernel on two threads (TrackerOptions.kernel_threads;
-compare on the wall clock: --clock cpu counts the calling thread only), both interleaved. Images: blurred-noise texture (so 1000 keypoints exist), shifted 3 px per frame, 640x480
+compare on the wall clock: --clock cpu counts the calling thread only), --coarse-ambiguity K rows
+with the coarse levels' ambiguity covariance (TrackerOptions.coarse_ambiguity; in "coarse"), all
+interleaved. Images: blurred-noise texture (so 1000 keypoints exist), shifted 3 px per frame, 640x480
 unless --size gives another (1226x370: KITTI's).
 Other jobs share the cores: the load average is printed before and after; compare rows of one run.
 """
@@ -115,6 +117,8 @@ def main(argv=None):
                         "every row, each further one adds rows (interleaved frame by frame)")
     p.add_argument("--weights", nargs="+", default=[], metavar="DIR",
                    help="also learned rows with these weights folders (interleaved frame by frame)")
+    p.add_argument("--coarse-ambiguity", nargs="+", type=float, default=[], metavar="K",
+                   help="also rows with TrackerOptions.coarse_ambiguity K (interleaved frame by frame)")
     p.add_argument("--size", default="640x480", metavar="WxH", help="image size (px)")
     args = p.parse_args(argv)
     try:
@@ -142,6 +146,8 @@ def main(argv=None):
         if args.previous:
             variants[f"{kind}, correlation kernel off"] = (False, base)
         variants.update({f"{kind}, kernel threads {k}": (True, {"kernel_threads": k}) for k in args.kernel_threads[1:]})
+        variants.update({f"{kind}, coarse ambiguity {k:g}": (True, {**base, "coarse_ambiguity": k})
+                         for k in args.coarse_ambiguity})
         if kind == "learned":
             variants.update({f"learned, weights {w}": (True, {**base, "weights": w}) for w in args.weights})
         for name, m in bench_similarity(kind, imgs, kps, args.threads, variants).items():
