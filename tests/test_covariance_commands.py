@@ -56,15 +56,14 @@ def test_covstats_uses_the_vo_tracker_and_settings(boxes_stats):
     same pair, labelled by patch."""
     from momentba_plugin.evaluation.tracker_samples import make_vo_tracker
     from momentba_plugin.io import load_sequence
-    from momentba_plugin.vo.config import CALIBRATION, VOConfig
+    from momentba_plugin.vo.config import VOConfig
 
     table, out = boxes_stats
     st = json.loads((out / "covstats.json").read_text())["settings"]
     config = VOConfig().with_frontend("learned", "anisotropic")
     tracker, calibration = make_vo_tracker(config)
     assert st["frontend"] == "learned" and st["num_features"] == config.frontend.num_features
-    assert st["tau"] == tracker.tau and st["calibration"] == [CALIBRATION["learned"][k] for k in
-                                                            ("magnitude_exponent", "anisotropy_exponent", "reference_px2")]
+    assert st["tau"] == tracker.tau and st["calibration"] == (None if calibration is None else list(calibration))
     seq = load_sequence("synthetic:boxes:2")
     a, b = seq[0], seq[1]
     kps = tracker.detect(a.image)

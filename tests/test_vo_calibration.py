@@ -62,16 +62,16 @@ def test_fit_refuses_too_few_matches():
 
 
 def test_config_defaults_per_kind_and_mode():
-    learned = config_from_dict({"frontend": {"kind": "learned"}}).frontend
-    assert learned.calibration_parameters() == tuple(CALIBRATION["learned"].values())
+    # the defaults are the identity for every kind: not applied at all (calibrated_covariance would
+    # return the input up to rounding)
+    identity = {"magnitude_exponent": 1.0, "anisotropy_exponent": 1.0, "reference_px2": 1.0}
+    assert CALIBRATION["learned"] == CALIBRATION["ncc"] == identity
+    assert config_from_dict({"frontend": {"kind": "learned"}}).frontend.calibration_parameters() is None
     assert config_from_dict({"frontend": {"kind": "learned", "covariance": "constant"}}).frontend \
         .calibration_parameters() is None
     assert config_from_dict({"frontend": {"kind": "orb"}}).frontend.calibration_parameters() is None
-    custom = config_from_dict({"frontend": {"kind": "learned", "calibration": {"magnitude_exponent": 1}}})
-    assert custom.frontend.calibration_parameters()[0] == 1.0
-    assert custom.frontend.calibration_parameters()[1:] == tuple(CALIBRATION["learned"].values())[1:]
-    # the identity is not applied at all (calibrated_covariance would return the input up to rounding)
-    assert CALIBRATION["ncc"] == {"magnitude_exponent": 1.0, "anisotropy_exponent": 1.0, "reference_px2": 1.0}
+    custom = config_from_dict({"frontend": {"kind": "learned", "calibration": {"magnitude_exponent": 0.3}}})
+    assert custom.frontend.calibration_parameters() == (0.3, 1.0, 1.0)  # the keys left out: the default's
     assert config_from_dict({"frontend": {"kind": "ncc"}}).frontend.calibration_parameters() is None
     off = {"magnitude_exponent": 1, "anisotropy_exponent": 1, "reference_px2": 1}
     assert config_from_dict({"frontend": {"kind": "learned", "calibration": off}}).frontend \

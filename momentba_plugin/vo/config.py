@@ -14,18 +14,17 @@ from momentba_plugin.errors import ConfigError
 FRONTENDS = ("learned", "ncc", "orb")
 COVARIANCES = ("anisotropic", "isotropic", "constant", "structure")
 CALIBRATION_KEYS = ("magnitude_exponent", "anisotropy_exponent", "reference_px2")
-#: per similarity-tracker kind: learned fitted on synthetic VO matches (`python eval/vo_diagnostics.py
-#: synthetic:hospital:60:0 synthetic:room:60:0 synthetic:corridor:60:0 --frontend learned --features 300
-#: --fit`, weights 9a8d2da): exponents that make the median NEES equal across bins of covariance size and
-#: axis ratio (the moments' size overstates the error growth: raw median NEES fell from 0.6 to 0.01
-#: from the smallest to the largest size bin on TartanAir); reference = the median size (px²), so an
-#: ordinary match weighs as much as with constant 1 px² weights. ncc: off (the same fit gives 0.30,
-#: 0.30, 0.56 px², which raised TartanAir ncc anisotropic r_rel from 0.198 to 0.219 deg/frame and the
-#: synthetic suite's from 0.0234 to 0.0285). The learned values predate its sub-pixel refinement
-#: (TrackerOptions.refine_radius): refitted on refined matches the fit gives 0.55, 0.25, 0.50 px²,
-#: which did worse on eval/experiments/synthetic_suite.yaml (0.0309 vs 0.0258 deg/frame), so they stay
+#: per similarity-tracker kind; the identity (1, 1, 1 px²) for both: the VO weighs with the moments as
+#: the tracker gives them. learned had size^0.30 with reference 0.44 px² (fitted with `python
+#: eval/vo_diagnostics.py synthetic:hospital:60:0 synthetic:room:60:0 synthetic:corridor:60:0 --frontend
+#: learned --features 300 --fit` at weights 9a8d2da, before the learned sub-pixel refinement); with
+#: the refinement that compression cost accuracy: without it learned anisotropic mean r_rel fell
+#: 0.0251 -> 0.0212 on the choice scenes (seeds 0, 1), 0.0273 -> 0.0231 on the held-out suite, and
+#: on the shared clips KITTI 0.0435 -> 0.0427, TartanAir 0.0886 -> 0.0736 deg/frame
+#: (docs/experiments.md "The VO-side calibration"). ncc: off since its fit (0.30, 0.30, 0.56 px²)
+#: raised TartanAir ncc anisotropic r_rel from 0.198 to 0.219 and the suite's from 0.0234 to 0.0285
 CALIBRATION = {
-    "learned": {"magnitude_exponent": 0.30, "anisotropy_exponent": 1.00, "reference_px2": 0.44},
+    "learned": {"magnitude_exponent": 1.0, "anisotropy_exponent": 1.0, "reference_px2": 1.0},
     "ncc": {"magnitude_exponent": 1.0, "anisotropy_exponent": 1.0, "reference_px2": 1.0},
 }
 
@@ -42,7 +41,7 @@ class FrontendConfig:
     options: dict = field(default_factory=dict)
     #: moment-covariance calibration for the anisotropic and isotropic modes
     #: (`measurements.calibrated_covariance`): keys magnitude_exponent, anisotropy_exponent,
-    #: reference_px2; keys left out take the kind's fitted value (CALIBRATION); all three 1: off
+    #: reference_px2; keys left out take the kind's default (CALIBRATION: 1 for every kind); all three 1: off
     calibration: dict = field(default_factory=dict)
     #: frames the runner reads and prepares (grey, pyramid, network: `VisualOdometry.prepare`) ahead
     #: of the frame being processed, each on a background thread of its own (vo/frame_source.py);
