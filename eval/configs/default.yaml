@@ -6,7 +6,7 @@ frontend:
   num_features: 1000
   min_distance_px: 10.0
   options: {}
-  calibration: {}          # moment-covariance calibration; {} = the kind's fitted values (vo/config.py CALIBRATION)
+  calibration: {}          # moment-covariance calibration; {} = the kind's defaults (vo/config.py CALIBRATION: none)
   prepare_ahead: null      # frames read and prepared ahead on background threads; 0: in line; null: learned 2, others 0
 initializer:
   min_matches: 60
