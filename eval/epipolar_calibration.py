@@ -121,7 +121,7 @@ def main(argv=None) -> int:
     ap.add_argument("--gap", type=int, default=1, help="frames between the two images of a pair")
     ap.add_argument("--features", type=int, default=1000, help="keypoints per first image")
     ap.add_argument("--coarse-ambiguity", type=float, default=None,
-                    help="TrackerOptions.coarse_ambiguity for every tracker (default: each kind's)")
+                    help="TrackerOptions.coarse_ambiguity for every tracker (default: the tracker's, 0: off)")
     ap.add_argument("--json", default=None, help="write the report as JSON here")
     args = ap.parse_args(argv)
     if args.pairs < 1 or args.gap < 1 or args.features < 1:

@@ -149,8 +149,8 @@ class TrackerOptions:
     #: modes and adds nothing. Applies to the anisotropic and isotropic covariances (isotropic: its
     #: trace / 2 * I). Off by default: learned 0.25 ranks the errors of held-out real pairs far better
     #: (DAC Spearman 0.44-0.92 -> 0.93-1.00 over five seeds) with the VO unchanged on the synthetic
-    #: scenes, but the shared TartanAir clip's learned anisotropic r_rel left its spread (docs/covariance.md
-    #: "A wrong coarse choice")
+    #: scenes, but the shared TartanAir clip's learned anisotropic r_rel left its spread (with the VO's
+    #: former size^0.30 calibration; docs/covariance.md "A wrong coarse choice")
     coarse_ambiguity: float = 0.0
 
     def __post_init__(self):
