@@ -393,8 +393,8 @@ class SimilarityTracker:
         at_centre = torch.where(valid[:, R, R], resp[:, R, R], torch.full_like(peak, -torch.inf))
         better = (peak - at_centre > self.options.coarse_margin).numpy()  # False where peak is -inf
         usable = better & np.isfinite(peak.numpy()) & np.isfinite(found).all(1)
-        moved = np.flatnonzero(usable)
-        if ambiguity is not None and len(moved):
+        if ambiguity is not None and usable.any():
+            moved = np.flatnonzero(usable)
             ambiguity[moved] += ambiguity_covariance(resp[moved], valid[moved], mu[moved], tau=self.tau, cell_px=s)
         return np.where(usable[:, None], found, centres)
 
