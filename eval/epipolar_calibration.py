@@ -25,10 +25,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import spearmanr
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import covariance_quality as cq  # noqa: E402
 from momentba_plugin.errors import ConfigError, DatasetError  # noqa: E402
 from momentba_plugin.frontend.tracker import SimilarityTracker  # noqa: E402
 from momentba_plugin.geometry.lie import hat  # noqa: E402
@@ -57,13 +58,9 @@ def epipolar_residuals(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> tuple[n
 
 
 def dac_spearman(sigma: np.ndarray, d: np.ndarray, bins: int = 10) -> float:
-    """Rank correlation over `bins` equal-count bins by sigma of predicted sigma against RMS d."""
-    if len(sigma) < 2 * bins:
-        return float("nan")
-    parts = np.array_split(np.argsort(sigma, kind="stable"), bins)
-    pred = [np.sqrt(np.mean(sigma[b] ** 2)) for b in parts]
-    meas = [np.sqrt(np.mean(d[b] ** 2)) for b in parts]
-    return float(spearmanr(pred, meas).statistic) if np.ptp(pred) > 0 else float("nan")
+    """`covariance_quality.dac_check`'s rank correlation (equal-count bins by sigma^2, predicted root
+    mean sigma^2 against RMS d); NaN with fewer than two tracks per bin."""
+    return cq.dac_check(sigma ** 2, d, bins)[2] if len(sigma) >= 2 * bins else float("nan")
 
 
 def pair_indices(sequence, pairs: int, gap: int) -> list[int]:
