@@ -208,7 +208,6 @@ class SimilarityTracker:
         if kind == "ncc" and self.refine_radius:
             raise ConfigError("SimilarityTracker option refine_radius: the ncc tracker's final map already is a "
                               "full-resolution NCC search; use 0")
-        self.covariance_kind = covariance
         self.covariance = make_covariance(covariance, tau=self.tau, sigma_w=opt.sigma_w,
                                           eig_min=opt.eig_min, eig_max=opt.eig_max)
         self.detector_options = DetectorOptions(num_features=num_features, nms_radius=opt.nms_radius,
@@ -296,7 +295,7 @@ class SimilarityTracker:
             kps = np.where(bad_input[:, None], 0.0, kps)
             centres = np.where(bad_input[:, None], 0.0, centres)
         levels = min(self.backend.num_levels(ref.features), self.backend.num_levels(cur.features))
-        with_ambiguity = opt.coarse_ambiguity > 0 and self.covariance_kind in ("anisotropic", "isotropic")
+        with_ambiguity = opt.coarse_ambiguity > 0 and self.covariance.kind in ("anisotropic", "isotropic")
         ambiguity = torch.zeros(len(kps), 2, 2, dtype=torch.float64) if with_ambiguity else None
         for level in range(levels - 1, 0, -1):
             inner = level < levels - 1 and opt.inner_coarse_radius is not None
@@ -369,7 +368,7 @@ class SimilarityTracker:
         """The final covariances (N, 2, 2) px^2 plus coarse_ambiguity times the coarse levels' ambiguity
         covariance (isotropic: as trace / 2 * I), eigenvalues clamped to [eig_min, eig_max]."""
         extra = self.options.coarse_ambiguity * ambiguity
-        if self.covariance_kind == "isotropic":
+        if self.covariance.kind == "isotropic":
             extra = 0.5 * extra.diagonal(dim1=-2, dim2=-1).sum(-1)[:, None, None] * torch.eye(2, dtype=extra.dtype)
         return clamp_eigenvalues(Sigma.double() + extra, self.options.eig_min, self.options.eig_max)[0]
 
